@@ -1,0 +1,56 @@
+"""The ``odinseg`` command line (also ``python -m odinseg``).
+
+Each subcommand lives next to the code it drives, in a module exposing ``HELP`` (one line),
+``add_arguments(parser)`` and ``run(args) -> int``. Those modules keep their top-level
+imports light (argparse only) so that ``odinseg --help`` stays fast; heavy imports happen
+inside ``run``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from odinseg import __version__
+
+# subcommand -> module implementing it
+COMMANDS: dict[str, str] = {
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="odinseg",
+        description="ODIN: one model for 2D and 3D instance segmentation.",
+    )
+    parser.add_argument("--version", action="version", version=f"odinseg {__version__}")
+    parser.add_argument(
+        "--debug", action="store_true", help="show full tracebacks instead of one-line errors"
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module_name in COMMANDS.items():
+        module = importlib.import_module(module_name)
+        command_parser = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.add_arguments(command_parser)
+        command_parser.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print("odinseg: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError, KeyError, RuntimeError) as error:
+        if args.debug:
+            raise
+        message = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        print(f"odinseg {args.command}: error: {message}", file=sys.stderr)
+        return 2

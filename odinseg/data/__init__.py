@@ -1,0 +1,1 @@
+"""Scenes, label spaces, and readers/writers for posed RGB-D data."""

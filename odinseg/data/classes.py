@@ -1,0 +1,106 @@
+"""Label spaces. NYU40 ids are used everywhere (DESIGN.md section 5).
+
+These are facts transcribed from the ScanNet benchmark: the 20 semantic classes of
+ScanNet-20 (``VALID_CLASS_IDS`` of the benchmark scripts) and its 18 instance classes (the
+same without wall and floor).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+# ScanNet-20 semantic classes, NYU40 id -> name (the names are the result JSON keys).
+SCANNET20: dict[int, str] = {
+    1: "wall",
+    2: "floor",
+    3: "cabinet",
+    4: "bed",
+    5: "chair",
+    6: "sofa",
+    7: "table",
+    8: "door",
+    9: "window",
+    10: "bookshelf",
+    11: "picture",
+    12: "counter",
+    14: "desk",
+    16: "curtain",
+    24: "refrigerator",
+    28: "shower curtain",
+    33: "toilet",
+    34: "sink",
+    36: "bathtub",
+    39: "otherfurniture",
+}
+
+# Predicted (semantic needs them) but ignored by instance evaluation.
+STUFF_IDS: tuple[int, ...] = (1, 2)
+
+# All 40 NYU40 class names, id -> name (ScanNet's nyu40 label map).
+NYU40: dict[int, str] = {
+    1: "wall", 2: "floor", 3: "cabinet", 4: "bed", 5: "chair", 6: "sofa", 7: "table",
+    8: "door", 9: "window", 10: "bookshelf", 11: "picture", 12: "counter", 13: "blinds",
+    14: "desk", 15: "shelves", 16: "curtain", 17: "dresser", 18: "pillow", 19: "mirror",
+    20: "floor mat", 21: "clothes", 22: "ceiling", 23: "books", 24: "refrigerator",
+    25: "television", 26: "paper", 27: "towel", 28: "shower curtain", 29: "box",
+    30: "whiteboard", 31: "person", 32: "night stand", 33: "toilet", 34: "sink", 35: "lamp",
+    36: "bathtub", 37: "bag", 38: "otherstructure", 39: "otherfurniture", 40: "otherprop",
+}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class ClassList:
+    """An ordered label space: ``ids[i]`` is the dataset label of model class ``i``.
+
+    ``instance_ids`` are the classes evaluated as instances (e.g. ScanNet-20 without wall and
+    floor). The model predicts ``len(ids)`` classes plus no-object.
+    """
+
+    name: str
+    ids: tuple[int, ...]
+    names: tuple[str, ...]
+    instance_ids: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        if len(self.ids) != len(self.names):
+            raise ValueError(f"class list {self.name!r}: {len(self.ids)} ids but {len(self.names)} names")
+        if len(set(self.ids)) != len(self.ids):
+            raise ValueError(f"class list {self.name!r}: duplicate ids")
+        unknown = set(self.instance_ids) - set(self.ids)
+        if unknown:
+            raise ValueError(f"class list {self.name!r}: instance ids {sorted(unknown)} not in ids")
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def name_of(self, label_id: int) -> str:
+        return self.names[self.index_of(label_id)]
+
+    def index_of(self, label_id: int) -> int:
+        try:
+            return self.ids.index(int(label_id))
+        except ValueError:
+            raise ValueError(
+                f"label id {label_id} is not in class list {self.name!r} (valid: {list(self.ids)})"
+            ) from None
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "ids": list(self.ids), "names": list(self.names),
+                "instance_ids": list(self.instance_ids)}
+
+    @classmethod
+    def from_json(cls, data: dict) -> ClassList:
+        return cls(name=str(data["name"]), ids=tuple(int(i) for i in data["ids"]),
+                   names=tuple(str(n) for n in data["names"]),
+                   instance_ids=tuple(int(i) for i in data["instance_ids"]))
+
+
+def scannet20() -> ClassList:
+    """ScanNet-20: 20 semantic classes, 18 instance classes (all but wall and floor)."""
+    ids = tuple(SCANNET20)
+    return ClassList(
+        name="scannet20",
+        ids=ids,
+        names=tuple(SCANNET20[i] for i in ids),
+        instance_ids=tuple(i for i in ids if i not in STUFF_IDS),
+    )

@@ -1,0 +1,75 @@
+"""The package contract: import cost, CLI entry points, README/CI sync, lint."""
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def quick_start_lines() -> list[str]:
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = text.split("## Quick start", 1)[1]
+    block = re.search(r"```bash\n(.*?)```", section, re.S)
+    assert block, "README Quick start has no ```bash block"
+    return block.group(1).strip().splitlines()
+
+
+def test_quick_start_has_install_and_test_lines():
+    lines = quick_start_lines()
+    assert len(lines) == 2, lines
+    assert lines[0].startswith("pip install ") and "odinseg" in lines[0]
+    assert lines[1].startswith("pip install ") and "pytest" in lines[1]
+
+
+def test_ci_runs_the_readme_test_line():
+    script = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
+    # .ci/run extracts the line itself; check its extraction gives the README's line.
+    extraction = script.split("<<'PY'\n", 1)[1].split("\nPY\n", 1)[0]
+    out = subprocess.run([sys.executable, "-c", extraction], cwd=ROOT, capture_output=True,
+                         text=True, check=True).stdout.strip()
+    assert out == quick_start_lines()[1]
+    assert 'bash -euo pipefail -c "$test_line"' in script
+
+
+def test_import_is_cheap():
+    code = ("import sys, time; t = time.perf_counter(); import odinseg; "
+            "dt = time.perf_counter() - t; "
+            "heavy = [m for m in ('torch', 'scipy', 'cv2', 'numpy') if m in sys.modules]; "
+            "print(dt, heavy)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split(maxsplit=1)
+    assert float(out[0]) < 1.0
+    assert out[1].strip() == "[]", f"heavy modules imported by `import odinseg`: {out[1]}"
+
+
+@pytest.mark.parametrize("entry", [[sys.executable, "-m", "odinseg"], ["odinseg"]])
+def test_cli_help(entry):
+    if entry == ["odinseg"] and shutil.which("odinseg") is None:
+        pytest.skip("console script not installed")
+    result = subprocess.run([*entry, "--help"], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert "usage: odinseg" in result.stdout
+
+
+def test_every_subcommand_has_help():
+    from odinseg.cli import COMMANDS
+
+    for name in COMMANDS:
+        result = subprocess.run([sys.executable, "-m", "odinseg", name, "--help"],
+                                capture_output=True, text=True)
+        assert result.returncode == 0, (name, result.stderr)
+        assert f"usage: odinseg {name}" in result.stdout
+
+
+def test_ruff_clean():
+    ruff = shutil.which("ruff")
+    if ruff is None:
+        pytest.skip("ruff not installed (it is in the test extras)")
+    result = subprocess.run([ruff, "check", "odinseg", "tests", "benchmarks"], cwd=ROOT,
+                            capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
