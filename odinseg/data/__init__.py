@@ -1,1 +1,29 @@
-"""Scenes, label spaces, and readers/writers for posed RGB-D data."""
+"""Scenes, label spaces, and readers/writers for posed RGB-D data.
+
+Names resolve lazily (``odinseg.data.Scene`` imports torch on first access only), so that
+``import odinseg.data.classes`` stays light.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS: dict[str, str] = {
+    "Scene": "odinseg.data.scene",
+    "ClassList": "odinseg.data.classes",
+    "scannet20": "odinseg.data.classes",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'odinseg.data' has no attribute {name!r}")
+    return getattr(importlib.import_module(module), name)
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
