@@ -1,0 +1,97 @@
+"""From one scene's (or image's) final logits to instances and a semantic map (DESIGN.md "Inference").
+
+Instances: softmax over C+1 classes, the no-object column dropped (and any ignored class
+columns, e.g. wall/floor for ScanNet-20 instances); the top-k (k = Q by default) of the
+flattened query x class scores; mask = logit > 0; score = class probability x mean sigmoid
+inside the mask. No NMS and no score threshold (deployment options belong to the API).
+Semantic: argmax_c sum_q p(q, c) * sigmoid(m_q).
+
+Tokens ``T`` are whatever the masks are predicted on (pixels, target voxels or segments);
+broadcast to points with ``odinseg.geometry.segment_broadcast`` / ``point_to_token``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from odinseg.errors import InputError
+
+
+def _check_logits(class_logits: torch.Tensor, mask_logits: torch.Tensor) -> None:
+    if class_logits.dim() != 2 or class_logits.shape[1] < 2:
+        raise InputError(f"class_logits: expected shape [Q,C+1] with C >= 1, got {list(class_logits.shape)}")
+    if mask_logits.dim() != 2 or mask_logits.shape[0] != class_logits.shape[0]:
+        raise InputError(f"mask_logits: expected shape [Q,T] with Q = {class_logits.shape[0]}, "
+                         f"got {list(mask_logits.shape)}")
+    for name, tensor in (("class_logits", class_logits), ("mask_logits", mask_logits)):
+        if not torch.isfinite(tensor).all():
+            raise InputError(f"{name}: expected finite values, got NaN/inf")
+
+
+def _class_probabilities(class_logits: torch.Tensor, ignore_classes: Sequence[int]) -> torch.Tensor:
+    """Softmax over C+1, no-object column dropped: [Q,C]; ignored columns are validated."""
+    num_classes = class_logits.shape[1] - 1
+    for c in ignore_classes:
+        if not 0 <= int(c) < num_classes:
+            raise InputError(f"ignore_classes: expected model class indices in [0, {num_classes}), got {c}")
+    return class_logits.float().softmax(-1)[:, :-1]
+
+
+def instances_from_logits(
+    class_logits: torch.Tensor,
+    mask_logits: torch.Tensor,
+    *,
+    topk: int | None = None,
+    ignore_classes: Sequence[int] = (),
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Instance masks, classes and scores from one prediction.
+
+    class_logits: [Q,C+1] (last column = no object); mask_logits: [Q,T].
+    topk: how many (query, class) pairs to keep (default Q, at most the number of scored pairs).
+    ignore_classes: model class indices that never become instances.
+    Returns masks bool [K,T], classes [K] int64 (model class index), scores [K] float32, in
+    descending order of class probability (ties: lower query, then lower class first).
+    """
+    _check_logits(class_logits, mask_logits)
+    probs = _class_probabilities(class_logits, ignore_classes)  # [Q,C]
+    num_queries, num_classes = probs.shape
+    keep = torch.ones(num_classes, dtype=torch.bool, device=probs.device)
+    keep[list(ignore_classes)] = False
+    kept_classes = torch.nonzero(keep).flatten()  # [C']
+    if kept_classes.numel() == 0:
+        raise InputError("ignore_classes: expected at least one class left to predict")
+    flat = probs[:, kept_classes].flatten()  # [Q*C'], query-major
+    k = num_queries if topk is None else int(topk)
+    if k < 0:
+        raise InputError(f"topk: expected a non-negative count, got {k}")
+    k = min(k, flat.numel())
+    order = torch.sort(flat, descending=True, stable=True).indices[:k]
+    query = order // kept_classes.numel()
+    classes = kept_classes[order % kept_classes.numel()]
+    class_scores = flat[order]
+    logits = mask_logits[query].float()  # [K,T]
+    masks = logits > 0
+    mask_scores = (logits.sigmoid() * masks).sum(1) / (masks.sum(1) + 1e-6)
+    return masks, classes, class_scores * mask_scores
+
+
+def semantic_from_logits(
+    class_logits: torch.Tensor,
+    mask_logits: torch.Tensor,
+    *,
+    ignore_classes: Sequence[int] = (),
+) -> torch.Tensor:
+    """Per-token model class index [T]: argmax_c sum_q p(q, c) * sigmoid(m_q).
+
+    class_logits: [Q,C+1]; mask_logits: [Q,T]; ``ignore_classes`` are never predicted.
+    """
+    _check_logits(class_logits, mask_logits)
+    probs = _class_probabilities(class_logits, ignore_classes)  # [Q,C]
+    scores = torch.einsum("qc,qt->ct", probs, mask_logits.float().sigmoid())  # [C,T]
+    if ignore_classes:
+        if len(set(int(c) for c in ignore_classes)) >= probs.shape[1]:
+            raise InputError("ignore_classes: expected at least one class left to predict")
+        scores[list(ignore_classes)] = -1.0
+    return scores.argmax(0)
