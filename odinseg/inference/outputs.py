@@ -1,0 +1,194 @@
+"""Files a person can look at or a benchmark can read, written from segmentation results.
+
+One scene's output folder::
+
+    instances.ply        points coloured by instance (grey = none); vertex fields x y z,
+                         red green blue, instance (id, 0 = none), label (label id)
+    semantic.ply         points coloured by predicted class; same fields
+    predictions.json     per instance: id, label name and id, score, point count, 3D box
+    scannet/instance/    ScanNet benchmark instance files (<scene>.txt + pred_mask/)
+    scannet/semantic/    <scene>.txt, one label id per target point
+    overlays/<frame>.png instances drawn on the colour frames
+    viewer.html          a self-contained 3D viewer (see :mod:`odinseg.inference.viewer`)
+
+PLY files are binary little-endian with one vertex element, as MeshLab and CloudCompare read.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from odinseg.inference.palette import class_colors, color_points_by_instance
+from odinseg.inference.results import ImageInstances, SceneInstances
+
+
+def _numpy(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def write_point_cloud(path: str | Path, xyz, colors, **scalar_fields) -> Path:
+    """Write a binary PLY point cloud.
+
+    xyz: [N,3] float, colors: [N,3] uint8, scalar_fields: name -> [N] int (stored int32).
+    """
+    from plyfile import PlyData, PlyElement
+
+    xyz = _numpy(xyz).astype(np.float32).reshape(-1, 3)
+    colors = _numpy(colors).astype(np.uint8).reshape(-1, 3)
+    if colors.shape[0] != xyz.shape[0]:
+        raise ValueError(f"{path}: {xyz.shape[0]} points but {colors.shape[0]} colours")
+    dtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+             ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    dtype += [(name, "<i4") for name in scalar_fields]
+    vertices = np.empty(xyz.shape[0], dtype=dtype)
+    vertices["x"], vertices["y"], vertices["z"] = xyz.T
+    vertices["red"], vertices["green"], vertices["blue"] = colors.T
+    for name, values in scalar_fields.items():
+        vertices[name] = _numpy(values).astype(np.int32).reshape(-1)
+    path = Path(path)
+    PlyData([PlyElement.describe(vertices, "vertex")], byte_order="<").write(str(path))
+    return path
+
+
+def write_instances_ply(result: SceneInstances, path: str | Path, min_score: float = 0.0) -> Path:
+    """Points coloured by instance (instances scoring below ``min_score`` not shown)."""
+    point_instance = _numpy(result.point_instance(min_score))
+    colors = color_points_by_instance(point_instance, result.num_instances)
+    return write_point_cloud(path, result.points, colors, instance=point_instance + 1,
+                             label=result.semantic)
+
+
+def write_semantic_ply(result: SceneInstances, path: str | Path, min_score: float = 0.0) -> Path:
+    """Points coloured by their predicted class."""
+    point_instance = _numpy(result.point_instance(min_score))
+    return write_point_cloud(path, result.points, class_colors(_numpy(result.semantic)),
+                             instance=point_instance + 1, label=result.semantic)
+
+
+def _rounded(values, digits: int = 4) -> list[float]:
+    return [round(float(v), digits) for v in values]
+
+
+def scene_predictions(result: SceneInstances) -> dict:
+    """The content of predictions.json for a 3D result (every instance, descending score)."""
+    boxes = _numpy(result.boxes())
+    counts = _numpy(result.masks.sum(1))
+    instances = []
+    for k, (label_id, name, score) in enumerate(zip(_numpy(result.label_ids), result.label_names(),
+                                                    _numpy(result.scores))):
+        box = None
+        if counts[k] > 0:
+            low, high = boxes[k, :3], boxes[k, 3:]
+            box = {"min": _rounded(low), "max": _rounded(high), "center": _rounded((low + high) / 2),
+                   "size": _rounded(high - low)}
+        instances.append({"id": k + 1, "label": name, "label_id": int(label_id),
+                          "score": round(float(score), 5), "num_points": int(counts[k]), "box": box})
+    semantic_ids, semantic_counts = np.unique(_numpy(result.semantic), return_counts=True)
+    semantic = {(result.classes.name_of(int(i)) if int(i) in result.classes.ids else str(int(i))):
+                int(c) for i, c in zip(semantic_ids, semantic_counts)}
+    return {"scene_id": result.scene_id, "mode": "3d", "class_list": result.classes.name,
+            "num_points": result.num_points, "num_views": result.num_views,
+            "num_instances": result.num_instances, "instances": instances,
+            "semantic_points": semantic}
+
+
+def image_predictions(result: ImageInstances, name: str = "") -> dict:
+    """The content of predictions.json for a 2D result (boxes are pixel x0, y0, x1, y1)."""
+    boxes = _numpy(result.boxes())
+    areas = _numpy(result.masks.flatten(1).sum(1)) if result.num_instances else np.zeros(0)
+    instances = []
+    for k, (label_id, label, score) in enumerate(zip(_numpy(result.label_ids), result.label_names(),
+                                                     _numpy(result.scores))):
+        box = None if areas[k] == 0 else [int(v) for v in boxes[k]]
+        instances.append({"id": k + 1, "label": label, "label_id": int(label_id),
+                          "score": round(float(score), 5), "num_pixels": int(areas[k]), "box": box})
+    height, width = result.semantic.shape
+    return {"image": name, "mode": "2d", "class_list": result.classes.name, "height": int(height),
+            "width": int(width), "num_instances": result.num_instances, "instances": instances}
+
+
+def write_json(path: str | Path, data: dict) -> Path:
+    path = Path(path)
+    path.write_text(json.dumps(data, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+    return path
+
+
+def write_submission(result: SceneInstances, folder: str | Path) -> dict[str, Path]:
+    """ScanNet benchmark files for this scene: ``folder/instance/<scene>.txt`` (+ pred_mask/)
+    and ``folder/semantic/<scene>.txt`` (one label id per target point)."""
+    from odinseg.evaluation import write_instance_predictions
+
+    if not result.scene_id:
+        raise ValueError("a ScanNet submission needs a scene id (SceneInstances.scene_id is empty)")
+    folder = Path(folder)
+    (folder / "instance").mkdir(parents=True, exist_ok=True)
+    (folder / "semantic").mkdir(parents=True, exist_ok=True)
+    write_instance_predictions(folder / "instance", result.scene_id, _numpy(result.masks),
+                               _numpy(result.label_ids), _numpy(result.scores))
+    semantic_path = folder / "semantic" / f"{result.scene_id}.txt"
+    np.savetxt(semantic_path, _numpy(result.semantic).astype(np.int64), fmt="%d")
+    return {"instance": folder / "instance" / f"{result.scene_id}.txt", "semantic": semantic_path}
+
+
+def write_scene_outputs(result: SceneInstances, rgb, out_dir: str | Path, *, min_score: float = 0.5,
+                        max_overlays: int | None = 30, viewer: bool = True,
+                        submission: bool = True) -> dict[str, Path]:
+    """Write every output of one 3D result into ``out_dir`` (which must exist).
+
+    rgb: [V,3,H,W] uint8 colour frames matching ``result.pixel_points`` (for the overlays;
+    None skips them). ``min_score`` hides weaker instances in the pictures (PLY colours,
+    overlays, viewer); predictions.json and the ScanNet files keep every instance.
+    ``max_overlays`` frames are drawn, evenly spaced (None = all).
+    """
+    from odinseg.inference.overlay import draw_instances, write_png
+    from odinseg.inference.viewer import write_viewer
+
+    out_dir = Path(out_dir)
+    written = {
+        "instances_ply": write_instances_ply(result, out_dir / "instances.ply", min_score),
+        "semantic_ply": write_semantic_ply(result, out_dir / "semantic.ply", min_score),
+        "predictions": write_json(out_dir / "predictions.json", scene_predictions(result)),
+    }
+    if submission:
+        written.update({f"scannet_{k}": v for k, v in write_submission(result, out_dir / "scannet").items()})
+    if rgb is not None and result.pixel_points is not None and result.num_views:
+        overlay_dir = out_dir / "overlays"
+        overlay_dir.mkdir(exist_ok=True)
+        views = np.arange(result.num_views)
+        if max_overlays is not None and views.size > max_overlays:
+            views = np.unique(np.linspace(0, views.size - 1, max_overlays).round().astype(int))
+        frame_ids = result.frame_ids or list(range(result.num_views))
+        captions = [f"{name} {score:.2f}"
+                    for name, score in zip(result.label_names(), _numpy(result.scores))]
+        for v in views:
+            image = _numpy(rgb[v]).transpose(1, 2, 0)
+            drawn = draw_instances(image, _numpy(result.frame_instance_map(int(v), min_score)),
+                                   captions, num_instances=result.num_instances)
+            write_png(overlay_dir / f"{frame_ids[v]}.png", drawn)
+        written["overlays"] = overlay_dir
+    if viewer:
+        written["viewer"] = write_viewer(result, out_dir / "viewer.html", min_score=min_score)
+    return written
+
+
+def write_image_outputs(result: ImageInstances, out_dir: str | Path, *, name: str = "image",
+                        min_score: float = 0.5) -> dict[str, Path]:
+    """Write a 2D result: ``overlay.png``, ``instances.png`` (16-bit instance id per pixel,
+    0 = none), ``semantic.png`` (16-bit label id per pixel) and ``predictions.json``."""
+    from odinseg.inference.overlay import draw_instances, write_png
+
+    out_dir = Path(out_dir)
+    index = _numpy(result.instance_map(min_score))
+    captions = [f"{n} {s:.2f}" for n, s in zip(result.label_names(), _numpy(result.scores))]
+    image = _numpy(result.rgb).transpose(1, 2, 0)
+    return {
+        "overlay": write_png(out_dir / "overlay.png",
+                             draw_instances(image, index, captions, num_instances=result.num_instances)),
+        "instances": write_png(out_dir / "instances.png", (index + 1).astype(np.uint16)),
+        "semantic": write_png(out_dir / "semantic.png", _numpy(result.semantic).astype(np.uint16)),
+        "predictions": write_json(out_dir / "predictions.json", image_predictions(result, name)),
+    }

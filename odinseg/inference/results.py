@@ -1,0 +1,150 @@
+"""What the segmenter returns: 3D instances on target points and 2D instances on an image.
+
+Instances are kept sorted by descending score; instance ``k`` is called ``id = k + 1`` in
+every written file (0 = no instance), matching the project's instance-label convention.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+
+from odinseg.data.classes import ClassList
+
+
+def _first_covering(masks: torch.Tensor, scores: torch.Tensor, min_score: float) -> torch.Tensor:
+    """masks: [K,N] bool, scores: [K] -> [N] int64 index of the highest-scoring mask with
+    score >= min_score that covers each column, -1 where none does (ties: lower index)."""
+    keep = torch.nonzero(scores >= min_score).flatten()
+    if keep.numel() == 0 or masks.shape[1] == 0:
+        return torch.full((masks.shape[1],), -1, dtype=torch.int64, device=masks.device)
+    order = keep[torch.argsort(-scores[keep], stable=True)]
+    covered = masks[order]  # [K',N]
+    first = covered.to(torch.uint8).argmax(0)  # argmax returns the first maximal index
+    return torch.where(covered.any(0), order[first], torch.full_like(first, -1))
+
+
+@dataclass
+class SceneInstances:
+    """3D instances on the target points of one scene (world coordinates).
+
+    points [M,3] float32, masks [K,M] bool, label_ids [K] int64 (dataset label ids, NYU40),
+    scores [K] float32 (descending), semantic [M] int64 (label id per point), colors [M,3]
+    uint8 or None, pixel_points [V,H,W] int64 (the target point each pixel of view v sees,
+    -1 where it sees none: the per-frame 2D masks are ``masks[:, pixel_points[v]]``),
+    frame_ids [V] (dataset frame numbers).
+    """
+
+    points: torch.Tensor
+    masks: torch.Tensor
+    label_ids: torch.Tensor
+    scores: torch.Tensor
+    semantic: torch.Tensor
+    classes: ClassList
+    colors: torch.Tensor | None = None
+    pixel_points: torch.Tensor | None = None
+    frame_ids: list[int] | None = None
+    scene_id: str = ""
+
+    @property
+    def num_instances(self) -> int:
+        return int(self.masks.shape[0])
+
+    @property
+    def num_points(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def num_views(self) -> int:
+        return 0 if self.pixel_points is None else int(self.pixel_points.shape[0])
+
+    def label_names(self) -> list[str]:
+        return [self.classes.name_of(int(i)) for i in self.label_ids]
+
+    def point_instance(self, min_score: float = 0.0) -> torch.Tensor:
+        """[M] int64: index k of the highest-scoring instance (score >= min_score) covering
+        each point, -1 for points in none."""
+        return _first_covering(self.masks, self.scores, min_score)
+
+    def filter(self, min_score: float) -> SceneInstances:
+        """The instances scoring at least ``min_score`` (points and semantic unchanged)."""
+        keep = self.scores >= min_score
+        return dataclasses.replace(self, masks=self.masks[keep], label_ids=self.label_ids[keep],
+                                   scores=self.scores[keep])
+
+    def boxes(self) -> torch.Tensor:
+        """[K,6] float32 axis-aligned boxes (min xyz, max xyz) of each instance's points
+        (NaN for an empty mask)."""
+        out = torch.full((self.num_instances, 6), float("nan"), dtype=torch.float32)
+        for k in range(self.num_instances):
+            inside = self.points[self.masks[k]]
+            if inside.shape[0]:
+                out[k, :3] = inside.amin(0)
+                out[k, 3:] = inside.amax(0)
+        return out
+
+    def frame_masks(self, view: int) -> torch.Tensor:
+        """[K,H,W] bool: the instance masks seen in view ``view`` (by projection)."""
+        pixel = self._pixel_points(view)
+        seen = pixel >= 0
+        masks = self.masks[:, pixel.clamp_min(0)]  # [K,H,W]
+        return masks & seen
+
+    def frame_instance_map(self, view: int, min_score: float = 0.0) -> torch.Tensor:
+        """[H,W] int64: index of the instance each pixel of view ``view`` shows, -1 none."""
+        pixel = self._pixel_points(view)
+        per_point = self.point_instance(min_score)
+        return torch.where(pixel >= 0, per_point[pixel.clamp_min(0)], torch.full_like(pixel, -1))
+
+    def frame_semantic(self, view: int) -> torch.Tensor:
+        """[H,W] int64: the label id each pixel of view ``view`` shows (0 = none)."""
+        pixel = self._pixel_points(view)
+        return torch.where(pixel >= 0, self.semantic[pixel.clamp_min(0)], torch.zeros_like(pixel))
+
+    def _pixel_points(self, view: int) -> torch.Tensor:
+        if self.pixel_points is None:
+            raise ValueError("these scene instances carry no per-frame pixel mapping")
+        return self.pixel_points[view]
+
+
+@dataclass
+class ImageInstances:
+    """2D instances on one image: masks [K,H,W] bool, label_ids [K] int64, scores [K] float32
+    (descending), semantic [H,W] int64 (label ids), rgb [3,H,W] uint8 (the input image)."""
+
+    masks: torch.Tensor
+    label_ids: torch.Tensor
+    scores: torch.Tensor
+    semantic: torch.Tensor
+    classes: ClassList
+    rgb: torch.Tensor | None = None
+
+    @property
+    def num_instances(self) -> int:
+        return int(self.masks.shape[0])
+
+    def label_names(self) -> list[str]:
+        return [self.classes.name_of(int(i)) for i in self.label_ids]
+
+    def filter(self, min_score: float) -> ImageInstances:
+        keep = self.scores >= min_score
+        return dataclasses.replace(self, masks=self.masks[keep], label_ids=self.label_ids[keep],
+                                   scores=self.scores[keep])
+
+    def instance_map(self, min_score: float = 0.0) -> torch.Tensor:
+        """[H,W] int64: index of the highest-scoring instance covering each pixel, -1 none."""
+        height, width = self.masks.shape[1:]
+        flat = _first_covering(self.masks.reshape(self.num_instances, -1), self.scores, min_score)
+        return flat.reshape(height, width)
+
+    def boxes(self) -> torch.Tensor:
+        """[K,4] float32 pixel boxes (x0, y0, x1, y1), inclusive extremes; NaN when empty."""
+        out = torch.full((self.num_instances, 4), float("nan"), dtype=torch.float32)
+        for k in range(self.num_instances):
+            rows = torch.nonzero(self.masks[k].any(1)).flatten()
+            cols = torch.nonzero(self.masks[k].any(0)).flatten()
+            if rows.numel():
+                out[k] = torch.tensor([cols[0], rows[0], cols[-1], rows[-1]], dtype=torch.float32)
+        return out
