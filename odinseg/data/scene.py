@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 
@@ -121,7 +122,7 @@ def sanitize_depth(depth: torch.Tensor, name: str = "depth") -> torch.Tensor:
         if median > MAX_MEDIAN_DEPTH_M:
             raise InputError(
                 f"{name}: median valid depth is {median:g}, expected metres (<= {MAX_MEDIAN_DEPTH_M:g}); "
-                "millimetre depth must be divided by 1000 (readers: pass depth_scale=1000)"
+                "divide millimetre depth by 1000 (readers: depth_scale = depth-image units per metre, 1000 for ScanNet)"
             )
     return depth
 
@@ -345,3 +346,35 @@ class Scene:
         T = torch.eye(4, dtype=torch.float64)
         T[:3, 3] = offset
         return self.transformed(T)
+
+
+def resize_intrinsics(intrinsics: torch.Tensor | np.ndarray, from_hw: tuple[int, int],
+                      to_hw: tuple[int, int]) -> np.ndarray:
+    """K [...,3,3] of an image of size ``from_hw`` -> K of the same camera resized to ``to_hw``.
+
+    Pixel centres sit at integer coordinates, so a resize by (sx, sy) maps u -> (u + 0.5) sx - 0.5:
+    fx, skew *= sx; fy *= sy; cx -> (cx + 0.5) sx - 0.5; cy -> (cy + 0.5) sy - 0.5 (what
+    ``cv2.resize`` does to pixel centres).
+    """
+    K = np.array(intrinsics.cpu() if isinstance(intrinsics, torch.Tensor) else intrinsics,
+                 dtype=np.float64)
+    sy, sx = to_hw[0] / from_hw[0], to_hw[1] / from_hw[1]
+    K[..., 0, :2] *= sx
+    K[..., 1, 1] *= sy
+    K[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
+    K[..., 1, 2] = (K[..., 1, 2] + 0.5) * sy - 0.5
+    return K
+
+
+def resize_image(image: np.ndarray, hw: tuple[int, int], *, nearest: bool) -> np.ndarray:
+    """image [H,W] or [H,W,C] -> [h,w(,C)]. Nearest (pixel-centre exact) for depth and labels,
+    area averaging when shrinking colour, bilinear when enlarging it."""
+    if tuple(image.shape[:2]) == tuple(hw):
+        return image
+    if nearest:
+        interpolation = cv2.INTER_NEAREST_EXACT
+    elif hw[0] <= image.shape[0] and hw[1] <= image.shape[1]:
+        interpolation = cv2.INTER_AREA
+    else:
+        interpolation = cv2.INTER_LINEAR
+    return cv2.resize(image, (int(hw[1]), int(hw[0])), interpolation=interpolation)
