@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import math
 
 import pytest
@@ -136,3 +137,68 @@ def test_auto_backend_and_errors():
             reference_offsets=torch.tensor([0, 5]))
     with pytest.raises(InputError, match="shape"):
         knn(points[:, :2], points, 1)
+
+
+def test_many_copies_resolve_by_index():
+    # 30 copies of 4 points: the 8 nearest of any copy are the 8 lowest-index copies
+    base = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    points = base.repeat(30, 1)  # row i is base[i % 4]
+    for backend in ["brute", *FAST_BACKENDS]:
+        d, i = knn(points, points, 8, backend=backend)
+        expected = (torch.arange(points.shape[0]) % 4)[:, None] + 4 * torch.arange(8)
+        assert torch.equal(i, expected), backend
+        assert bool((d == 0).all())
+
+
+@pytest.mark.parametrize("backend", FAST_BACKENDS)
+def test_float32_mixed_dtype_and_small_blocks(backend, monkeypatch):
+    # the package re-exports the function knn, so fetch the module itself
+    knn_module = importlib.import_module("odinseg.geometry.knn")
+
+    g = torch.Generator().manual_seed(4)
+    reference = torch.rand(400, 3, generator=g)
+    query = torch.cat([reference[:50], torch.rand(150, 3, generator=g)])
+    expected = knn(query, reference, 9, backend="brute")
+    assert expected[0].dtype == torch.float32
+    monkeypatch.setattr(knn_module, "_ROW_BLOCK", 17)  # several exactness passes
+    assert_same(knn(query, reference, 9, backend=backend, chunk_bytes=4096), expected)
+    mixed = knn(query.double(), reference, 9, backend=backend)
+    assert mixed[0].dtype == torch.float64
+    assert_same(mixed, knn(query.double(), reference.double(), 9, backend="brute"))
+
+
+def test_translation_leaves_neighbours_unchanged():
+    g = torch.Generator().manual_seed(5)
+    points = torch.rand(500, 3, generator=g, dtype=torch.float64)
+    d, i = knn(points, points, 8)
+    d2, i2 = knn(points + torch.tensor([100.0, -50.0, 7.0], dtype=torch.float64), points
+                 + torch.tensor([100.0, -50.0, 7.0], dtype=torch.float64), 8)
+    assert torch.equal(i, i2)
+    torch.testing.assert_close(d, d2, rtol=0, atol=1e-12)
+
+
+def test_lattice_with_large_k_needs_expansion_and_stays_exact():
+    axes = torch.arange(5, dtype=torch.float32) * 0.02
+    lattice = torch.stack(torch.meshgrid(axes, axes, axes, indexing="ij"), -1).reshape(-1, 3)
+    expected = knn(lattice, lattice, 27, backend="brute")
+    for backend in FAST_BACKENDS:
+        assert_same(knn(lattice, lattice, 27, backend=backend), expected)
+
+
+def test_integer_coordinates_rejected():
+    with pytest.raises(InputError, match="floating"):
+        knn(torch.zeros(3, 3, dtype=torch.int64), torch.zeros(3, 3), 1)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("backend", ["brute", *FAST_BACKENDS])
+def test_cuda_matches_cpu(backend):
+    g = torch.Generator().manual_seed(6)
+    reference = torch.cat([torch.rand(3000, 3, generator=g), torch.rand(50, 3, generator=g)
+                           .repeat(4, 1)])
+    query = torch.rand(1000, 3, generator=g)
+    qo, ro = torch.tensor([0, 400, 1000]), torch.tensor([0, 2000, 3200])
+    cpu = knn(query, reference, 8, query_offsets=qo, reference_offsets=ro, backend="brute")
+    cuda = knn(query.cuda(), reference.cuda(), 8, query_offsets=qo.cuda(),
+               reference_offsets=ro.cuda(), backend=backend)
+    assert_same((cuda[0].cpu(), cuda[1].cpu()), cpu)

@@ -40,6 +40,8 @@ __all__ = ["knn", "knn_brute_force", "choose_backend", "KNN_BACKENDS"]
 KNN_BACKENDS = ("auto", "kdtree", "chunked", "brute")
 # Default size of one distance block of the chunked backend.
 DEFAULT_CHUNK_BYTES = {"cpu": 128 * 2**20, "cuda": 1024 * 2**20}
+# Queries per exactness pass: bounds the candidate temporaries to O(block * k).
+_ROW_BLOCK = 1 << 16
 
 
 def choose_backend(device: torch.device, backend: str = "auto") -> str:
@@ -245,30 +247,35 @@ class _Request:
 
 
 def _exact_from_candidates(req: _Request, searcher) -> tuple[torch.Tensor, torch.Tensor]:
-    """Search with growing candidate sets until every row's top k is proven exact."""
+    """Search with growing candidate sets until every row's top k is proven exact.
+
+    Queries go in blocks of ``_ROW_BLOCK`` rows so that the temporaries stay O(block * k).
+    """
     num_query = req.query.shape[0]
     device = req.query.device
     distances = torch.full((num_query, req.k), float("inf"), dtype=req.dtype, device=device)
     indices = torch.full((num_query, req.k), -1, dtype=torch.int64, device=device)
-    rows = torch.arange(num_query, device=device)
     available = req.reference_count[req.query_scene]  # [M] reference rows of each query
-    width = req.k + 1
-    while rows.numel():
-        query = req.query[rows]
-        approx, candidates = searcher.search(query, req.query_scene[rows], width)
-        key = _distance_key(query, req.reference, candidates)  # [m,width]
-        key, candidates = _sort_by_key_then_index(key, candidates)
-        top_key, top_index = key[:, :req.k], candidates[:, :req.k]
-        # Every point outside the candidate set has approximate distance >= last, so its key
-        # is >= lower; the top k is final when lower > the k-th key (ties included).
-        last = approx[:, -1].to(torch.float64)
-        lower = (last * (1 - searcher.relative_error)).square()
-        lower = lower.masked_fill(torch.isinf(last), float("-inf"))
-        done = (available[rows] <= width) | (lower > top_key[:, -1])
-        distances[rows[done]] = _distance_from_key(top_key[done], req.dtype)
-        indices[rows[done]] = top_index[done]
-        rows = rows[~done]
-        width *= 2
+    for block_start in range(0, num_query, _ROW_BLOCK):
+        rows = torch.arange(block_start, min(block_start + _ROW_BLOCK, num_query),
+                            device=device)
+        width = req.k + 1
+        while rows.numel():
+            query = req.query[rows]
+            approx, candidates = searcher.search(query, req.query_scene[rows], width)
+            key = _distance_key(query, req.reference, candidates)  # [m,width]
+            key, candidates = _sort_by_key_then_index(key, candidates)
+            top_key, top_index = key[:, :req.k], candidates[:, :req.k]
+            # Every point outside the candidate set has approximate distance >= last, so its
+            # key is >= lower; the top k is final when lower > the k-th key (ties included).
+            last = approx[:, -1].to(torch.float64)
+            lower = (last * (1 - searcher.relative_error)).square()
+            lower = lower.masked_fill(torch.isinf(last), float("-inf"))
+            done = (available[rows] <= width) | (lower > top_key[:, -1])
+            distances[rows[done]] = _distance_from_key(top_key[done], req.dtype)
+            indices[rows[done]] = top_index[done]
+            rows = rows[~done]
+            width *= 2
     return distances, indices
 
 
