@@ -13,6 +13,15 @@ _EXPORTS: dict[str, str] = {
     "Scene": "odinseg.data.scene",
     "ClassList": "odinseg.data.classes",
     "scannet20": "odinseg.data.classes",
+    "read_scannet_scene": "odinseg.data.scannet",
+    "write_scannet_scene": "odinseg.data.scannet",
+    "read_label_tsv": "odinseg.data.scannet",
+    "write_label_tsv": "odinseg.data.scannet",
+    "write_benchmark_gt": "odinseg.data.scannet",
+    "iter_sens_frames": "odinseg.data.sens",
+    "read_sens": "odinseg.data.sens",
+    "write_sens": "odinseg.data.sens",
+    "inpaint_depth": "odinseg.data.depth",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -327,7 +327,7 @@ def vertex_labels(segments: np.ndarray, aggregation_file: str | Path,
 # ----------------------------------------------------------------------------- reader
 
 
-def _check_args(frame_stride: int, max_frames: int | None, image_size: tuple[int, int] | None,
+def check_read_options(frame_stride: int, max_frames: int | None, image_size: tuple[int, int] | None,
                 depth_scale: float) -> tuple[int, int] | None:
     if int(frame_stride) < 1:
         raise InputError(f"frame_stride: expected an integer >= 1, got {frame_stride}")
@@ -437,7 +437,7 @@ def read_scannet_scene(
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"{folder}: scene folder not found")
-    image_size = _check_args(frame_stride, max_frames, image_size, depth_scale)
+    image_size = check_read_options(frame_stride, max_frames, image_size, depth_scale)
     files = {name: _frame_files(folder / name, suffixes)
              for name, suffixes in (("color", COLOR_SUFFIXES), ("depth", (".png",)), ("pose", (".txt",)))}
     all_ids = set().union(*files.values())
