@@ -109,14 +109,19 @@ def check_poses(poses: torch.Tensor, name: str = "cam_to_world") -> None:
 
 
 def sanitize_depth(depth: torch.Tensor, name: str = "depth") -> torch.Tensor:
-    """Metric depth [...]: NaN/inf/negative readings -> 0 (warned, counted); mm-as-m is an error."""
-    bad = ~torch.isfinite(depth) | (depth < 0)
+    """Metric depth [...,H,W]: NaN/inf/negative readings -> 0 (warned, counted); a median valid
+    depth (over every 4th row and column) above 20 m is an error (millimetres passed as metres)."""
+    bad = ~(depth >= 0)  # NaN compares false
+    bad |= depth == float("inf")
     num_bad = int(bad.sum())
     if num_bad:
         warnings.warn(f"{name}: {num_bad} non-finite or negative depth readings set to 0 (no reading)",
                       stacklevel=3)
         depth = torch.where(bad, torch.zeros((), dtype=depth.dtype, device=depth.device), depth)
-    valid = depth[depth > 0]
+    sample = depth[..., ::4, ::4]  # every 16th pixel is plenty to tell millimetres from metres
+    valid = sample[sample > 0]
+    if valid.numel() == 0:
+        valid = depth[depth > 0]
     if valid.numel():
         median = float(valid.median())
         if median > MAX_MEDIAN_DEPTH_M:
