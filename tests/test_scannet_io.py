@@ -164,6 +164,12 @@ def test_analytic_unprojection(tmp_path):
     np.testing.assert_allclose(xyz[0, 0], [2.0, 1.0, 5.0], atol=1e-6)
     # Pixel (u=4, v=1): camera (1,-0.5,2) -> (0.5, 1, 2) + t.
     np.testing.assert_allclose(xyz[1, 4], [1.5, 3.0, 5.0], atol=1e-6)
+    # The model's unprojection agrees on the scene as read.
+    from odinseg.geometry import unproject as model_unproject
+
+    points, valid = model_unproject(back.depth, back.intrinsics, back.cam_to_world)
+    assert valid.all()
+    np.testing.assert_allclose(points[0].double().numpy(), xyz, atol=1e-5)
 
 
 def test_color_larger_than_depth_is_resized_and_k_scaled(tmp_path):

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -205,6 +207,15 @@ def test_select_views_and_slicing():
         scene.select_views([3])
     with pytest.raises(InputError, match="view index"):
         scene[5:]
+    with pytest.raises(InputError, match="view index: expected integers"):
+        scene.select_views(torch.tensor([0.0, 1.0]))
+
+
+def test_data_package_imports_lazily():
+    code = ("import sys; import odinseg.data.classes; print('torch' in sys.modules); "
+            "from odinseg.data import Scene, read_sens; print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "True"]
 
 
 def test_to_device_keeps_everything():

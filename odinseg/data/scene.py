@@ -288,6 +288,8 @@ class Scene:
     def select_views(self, index: Sequence[int] | torch.Tensor) -> Scene:
         """Views ``index`` (ints, LongTensor or bool mask [V]) in that order; points untouched."""
         index = torch.as_tensor(index, device=self.device)
+        if index.is_floating_point():
+            raise InputError(f"view index: expected integers or a bool mask, got dtype {index.dtype}")
         if index.dtype == torch.bool:
             if index.shape != (self.num_views,):
                 raise InputError(f"view mask: expected shape [{self.num_views}], got {list(index.shape)}")
