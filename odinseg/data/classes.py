@@ -7,6 +7,9 @@ same without wall and floor).
 
 from __future__ import annotations
 
+import functools
+import importlib.resources
+import json
 from dataclasses import dataclass
 
 # ScanNet-20 semantic classes, NYU40 id -> name (the names are the result JSON keys).
@@ -104,3 +107,38 @@ def scannet20() -> ClassList:
         names=tuple(SCANNET20[i] for i in ids),
         instance_ids=tuple(i for i in ids if i not in STUFF_IDS),
     )
+
+
+# ScanNet200: ids are ScanNet raw category ids (the tsv's ``id`` column), not NYU40 ids. The
+# ids, names and head/common/tail splits are transcribed from ScanNet's ScanNet200 constants
+# into odinseg/resources/scannet200.json.
+SCANNET200_SPLITS: tuple[str, ...] = ("head", "common", "tail")
+
+
+@functools.lru_cache(maxsize=1)
+def _scannet200_table() -> dict:
+    text = importlib.resources.files("odinseg").joinpath("resources/scannet200.json").read_text()
+    return json.loads(text)
+
+
+def scannet200() -> ClassList:
+    """ScanNet200: 200 semantic classes; instance classes are all but wall (1) and floor (3)."""
+    table = _scannet200_table()
+    ids = tuple(int(row["id"]) for row in table["classes"])
+    stuff = set(table["stuff_ids"])
+    return ClassList(
+        name="scannet200",
+        ids=ids,
+        names=tuple(str(row["name"]) for row in table["classes"]),
+        instance_ids=tuple(i for i in ids if i not in stuff),
+    )
+
+
+def scannet200_splits() -> dict[str, tuple[int, ...]]:
+    """ScanNet200 frequency splits ``{"head", "common", "tail"} -> class ids`` (66/68/66).
+
+    Wall and floor are in ``head``; instance evaluation drops them (64 head classes).
+    """
+    rows = _scannet200_table()["classes"]
+    return {split: tuple(int(r["id"]) for r in rows if r["split"] == split)
+            for split in SCANNET200_SPLITS}
