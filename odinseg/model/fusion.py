@@ -1,0 +1,397 @@
+"""ODIN's 3D cross-view fusion: kNN attention over the voxelized sensor points of all views.
+
+A 3D layer works on one stride's feature maps of a scene batch: every pixel with a depth
+reading is lifted to 3D (``odinseg.geometry.unproject``, top-left pixel of each stride x
+stride cell), the points are voxelized (2 / 4 / 8 / 16 cm for strides 4 / 8 / 16 / 32) in
+the scene's internal frame and features and xyz are mean-pooled per voxel. Each voxel attends
+to its k = 8 nearest voxels (itself included; computed once per level and reused): keys =
+neighbour feature + MLP(p_j - p_i), values = neighbour feature, query = LN(x) + MLP(0),
+8 heads, then a pre-norm FFN (4d) and a LayerNorm. Each pixel then takes its voxel's
+feature; pixels without depth make no token and keep their 2D feature.
+
+Internal frame: a scene's origin is the minimum corner of its valid stride-4 points (and
+target points) snapped down to the 16 cm grid. Every voxel size divides 16 cm, so the voxel
+grid and every coordinate the network sees are unchanged by a global translation of the
+input by a multiple of 16 cm, and shift by less than one coarse voxel otherwise.
+
+``CrossViewAttention`` is the bare stack (the pixel decoder's per-scale 3D layer);
+``CrossViewFusion`` wraps it for a backbone stage: 1x1 conv + GroupNorm to d, the stack,
+1x1 conv + GroupNorm back, residual add (at pixels with depth).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from odinseg.errors import InputError
+from odinseg.geometry import knn, scatter_mean, voxelize
+from odinseg.model.mask_decoder import FFNLayer
+
+# The grid (metres) the internal frame is snapped to; every voxel size divides it.
+FRAME_GRID = 0.16
+# Queries per chunk of the kNN attention (bounds the [chunk,k,d] working set).
+ATTENTION_CHUNK = 32768
+
+
+@dataclass
+class FusionConfig:
+    """mode: "interleaved" (3D layers after res3/res4/res5 and in the pixel decoder),
+    "after_backbone" (pixel decoder only: the paper's "no interleaving"), "none" (no 3D
+    layers; 3D upsampling and the 3D decoder stay).
+    dim: width d of the backbone fusion blocks; heads; ffn_dim (None = 4d); k neighbours;
+    backbone_layers: 3D layers after res3, res4, res5; decoder_layers: per pixel-decoder scale.
+    voxel_sizes: metres for strides 4, 8, 16, 32.
+    """
+
+    mode: Literal["interleaved", "after_backbone", "none"] = "interleaved"
+    dim: int = 256
+    heads: int = 8
+    ffn_dim: int | None = None
+    k: int = 8
+    backbone_layers: tuple[int, int, int] = (2, 6, 2)
+    decoder_layers: int = 1
+    voxel_sizes: tuple[float, float, float, float] = (0.02, 0.04, 0.08, 0.16)
+
+    def voxel_size(self, stride: int) -> float:
+        return self.voxel_sizes[(4, 8, 16, 32).index(stride)]
+
+
+FUSION_MODES = ("interleaved", "after_backbone", "none")
+
+
+# ---------------------------------------------------------------------------- geometry
+
+
+def frame_origins(
+    xyz: torch.Tensor,
+    valid: torch.Tensor,
+    view_offsets: torch.Tensor,
+    points: torch.Tensor | None = None,
+    point_offsets: torch.Tensor | None = None,
+    grid: float = FRAME_GRID,
+) -> torch.Tensor:
+    """Internal-frame origin of each scene: [B,3] float64.
+
+    xyz: [V,h,w,3] world points, valid: [V,h,w]; optional target points [M,3] with
+    point_offsets. The origin is the minimum corner of the scene's valid points (and target
+    points) rounded down to a multiple of ``grid``. A scene with no valid point and no
+    target point is an InputError.
+    """
+    origins = []
+    bounds = view_offsets.tolist()
+    for b, (start, end) in enumerate(zip(bounds, bounds[1:])):
+        candidates = [xyz[start:end][valid[start:end]].to(torch.float64)]
+        if points is not None:
+            candidates.append(points[int(point_offsets[b]):int(point_offsets[b + 1])].to(torch.float64))
+        scene = torch.cat(candidates)
+        if scene.shape[0] == 0:
+            raise InputError(f"depth: scene {b} has no valid depth reading in any view "
+                             "(expected depth > 0 somewhere for 3D mode)")
+        if points is not None and bool(valid[start:end].sum() == 0):
+            raise InputError(f"depth: scene {b} has target points but no valid depth reading "
+                             "to take features from")
+        origins.append(torch.floor(scene.min(0).values / grid) * grid)
+    return torch.stack(origins)
+
+
+@dataclass
+class VoxelLevel:
+    """One stride's sensor points of a scene batch, voxelized in the internal frame.
+
+    Pixels are the rows of the flattened maps [V*h*w] (view-major, then row, column).
+    ``pixel_xyz [V*h*w,3]`` internal-frame points (finite; meaningless where invalid),
+    ``pixel_valid [V*h*w]``, ``pixel_to_voxel [V*h*w]`` (-1 where invalid), ``pixel_offsets``
+    and ``voxel_offsets`` [B+1], ``voxel_xyz [N,3]`` mean point per voxel.
+    """
+
+    stride: int
+    voxel_size: float
+    shape: tuple[int, int, int]
+    pixel_xyz: torch.Tensor
+    pixel_valid: torch.Tensor
+    pixel_to_voxel: torch.Tensor
+    pixel_offsets: torch.Tensor
+    voxel_xyz: torch.Tensor
+    voxel_offsets: torch.Tensor
+    _neighbors: dict[int, torch.Tensor] = field(default_factory=dict, repr=False)
+
+    @property
+    def num_voxels(self) -> int:
+        return int(self.voxel_xyz.shape[0])
+
+    def neighbors(self, k: int) -> torch.Tensor:
+        """k nearest voxels of each voxel within its scene (itself first): [N,k], -1 = none."""
+        if k not in self._neighbors:
+            self._neighbors[k] = knn(self.voxel_xyz, self.voxel_xyz, k, query_offsets=self.voxel_offsets,
+                                     reference_offsets=self.voxel_offsets)[1]
+        return self._neighbors[k]
+
+    def pool(self, pixel_feats: torch.Tensor) -> torch.Tensor:
+        """Mean per voxel of pixel rows [V*h*w,C] -> [N,C]."""
+        return scatter_mean(pixel_feats, self.pixel_to_voxel, self.num_voxels)
+
+    def scatter_back(self, voxel_feats: torch.Tensor, pixel_feats: torch.Tensor) -> torch.Tensor:
+        """Each valid pixel takes its voxel's row; invalid pixels keep ``pixel_feats``: [V*h*w,C]."""
+        gathered = voxel_feats[self.pixel_to_voxel.clamp(min=0)]
+        return torch.where(self.pixel_valid[:, None], gathered, pixel_feats)
+
+    def maps_to_rows(self, maps: torch.Tensor) -> torch.Tensor:
+        """[V,C,h,w] -> [V*h*w,C]."""
+        return maps.permute(0, 2, 3, 1).reshape(-1, maps.shape[1])
+
+    def rows_to_maps(self, rows: torch.Tensor) -> torch.Tensor:
+        """[V*h*w,C] -> [V,C,h,w]."""
+        views, h, w = self.shape
+        return rows.view(views, h, w, -1).permute(0, 3, 1, 2)
+
+
+def build_voxel_level(
+    xyz: torch.Tensor,
+    valid: torch.Tensor,
+    view_offsets: torch.Tensor,
+    *,
+    stride: int,
+    voxel_size: float,
+    dtype: torch.dtype,
+) -> VoxelLevel:
+    """Voxelize each scene's valid points of one stride.
+
+    xyz: [V,h,w,3] internal-frame points (float64 preferred), valid: [V,h,w], view_offsets
+    [B+1]. Voxels never merge across scenes; they are numbered scene by scene.
+    """
+    views, h, w, _ = xyz.shape
+    rows = xyz.reshape(-1, 3)
+    valid_rows = valid.reshape(-1)
+    pixel_offsets = view_offsets * (h * w)
+    index = torch.full_like(valid_rows, -1, dtype=torch.int64)
+    counts = [0]
+    bounds = pixel_offsets.tolist()
+    for start, end in zip(bounds, bounds[1:]):
+        scene_index, num = voxelize(rows[start:end], voxel_size, valid_rows[start:end])
+        index[start:end] = torch.where(scene_index >= 0, scene_index + sum(counts), scene_index)
+        counts.append(num)
+    voxel_offsets = torch.tensor(counts, device=xyz.device).cumsum(0)
+    num_voxels = int(voxel_offsets[-1])
+    voxel_xyz = scatter_mean(rows.to(torch.float64), index, num_voxels).to(dtype)
+    safe_rows = torch.where(valid_rows[:, None], rows, torch.zeros((), dtype=rows.dtype, device=rows.device))
+    return VoxelLevel(stride=stride, voxel_size=voxel_size, shape=(views, h, w),
+                      pixel_xyz=safe_rows.to(dtype), pixel_valid=valid_rows, pixel_to_voxel=index,
+                      pixel_offsets=pixel_offsets, voxel_xyz=voxel_xyz, voxel_offsets=voxel_offsets)
+
+
+# ---------------------------------------------------------------------------- attention
+
+
+def relative_position_mlp(dim: int) -> nn.Sequential:
+    """Linear(3,d) - LayerNorm - ReLU - Linear(d,d): embeds p_j - p_i (and 0 for the query)."""
+    mlp = nn.Sequential(nn.Linear(3, dim), nn.LayerNorm(dim), nn.ReLU(), nn.Linear(dim, dim))
+    for parameter in mlp.parameters():
+        if parameter.dim() > 1:
+            nn.init.xavier_uniform_(parameter)
+    return mlp
+
+
+def knn_attention_reference(
+    query: torch.Tensor,
+    feats: torch.Tensor,
+    neighbors: torch.Tensor,
+    key_pos: torch.Tensor,
+    in_proj_weight: torch.Tensor,
+    in_proj_bias: torch.Tensor,
+    out_proj_weight: torch.Tensor,
+    out_proj_bias: torch.Tensor,
+    heads: int,
+) -> torch.Tensor:
+    """Plain kNN attention: keys = W_k (feats[j] + key_pos[i,j]) + b_k, values = W_v feats[j] + b_v.
+
+    query: [N,d] (already normalised, query position added); feats: [T,d] the tokens the
+    neighbours index; neighbors: [N,k] rows of feats (-1 = missing, ignored); key_pos:
+    [N,k,d]. Weights in nn.MultiheadAttention's layout. Returns [N,d].
+    """
+    num, dim = query.shape
+    k = neighbors.shape[1]
+    head_dim = dim // heads
+    wq, wk, wv = in_proj_weight.chunk(3)
+    bq, bk, bv = in_proj_bias.chunk(3)
+    found = neighbors >= 0
+    gathered = feats[neighbors.clamp(min=0)]  # [N,k,d]
+    q = F.linear(query, wq, bq).view(num, heads, head_dim)
+    keys = F.linear(gathered + key_pos, wk, bk).view(num, k, heads, head_dim)
+    values = F.linear(gathered, wv, bv).view(num, k, heads, head_dim)
+    scores = torch.einsum("nhc,nkhc->nhk", q, keys) / math.sqrt(head_dim)
+    scores = scores.masked_fill(~found[:, None, :], float("-inf"))
+    out = torch.einsum("nhk,nkhc->nhc", scores.softmax(-1), values).reshape(num, dim)
+    return F.linear(out, out_proj_weight, out_proj_bias)
+
+
+def knn_attention_factorized(
+    query: torch.Tensor,
+    feats: torch.Tensor,
+    neighbors: torch.Tensor,
+    key_pos: torch.Tensor,
+    in_proj_weight: torch.Tensor,
+    in_proj_bias: torch.Tensor,
+    out_proj_weight: torch.Tensor,
+    out_proj_bias: torch.Tensor,
+    heads: int,
+    chunk: int = ATTENTION_CHUNK,
+) -> torch.Tensor:
+    """Same result as :func:`knn_attention_reference`, without projecting N*k keys.
+
+    Keys and values are projected once per token and gathered. The position part of the
+    score, q_h . (W_k,h key_pos), is computed as (W_k,h^T q_h) . key_pos: N*d*d work instead
+    of N*k*d*d. Queries are processed ``chunk`` at a time.
+    """
+    num, dim = query.shape
+    head_dim = dim // heads
+    wq, wk, wv = in_proj_weight.chunk(3)
+    bq, bk, bv = in_proj_bias.chunk(3)
+    token_keys = F.linear(feats, wk, bk).view(-1, heads, head_dim)  # [T,h,c]
+    token_values = F.linear(feats, wv, bv).view(-1, heads, head_dim)  # [T,h,c]
+    wk_heads = wk.view(heads, head_dim, dim)  # [h,c,d]
+    scale = 1.0 / math.sqrt(head_dim)
+    outputs = []
+    for start in range(0, num, chunk):
+        end = min(start + chunk, num)
+        idx = neighbors[start:end]
+        found = idx >= 0
+        idx = idx.clamp(min=0)
+        q = F.linear(query[start:end], wq, bq).view(-1, heads, head_dim)  # [n,h,c]
+        q_in_feature_space = torch.einsum("nhc,hcd->nhd", q, wk_heads)  # [n,h,d]
+        scores = torch.einsum("nhc,nkhc->nhk", q, token_keys[idx])
+        scores = scores + torch.einsum("nhd,nkd->nhk", q_in_feature_space, key_pos[start:end])
+        scores = (scores * scale).masked_fill(~found[:, None, :], float("-inf"))
+        out = torch.einsum("nhk,nkhc->nhc", scores.softmax(-1), token_values[idx])
+        outputs.append(out.reshape(-1, dim))
+    out = torch.cat(outputs) if len(outputs) != 1 else outputs[0]
+    return F.linear(out, out_proj_weight, out_proj_bias)
+
+
+# The one place that picks the implementation ("factorized" is the fast path).
+KNN_ATTENTION = {"factorized": knn_attention_factorized, "reference": knn_attention_reference}
+
+
+class KNNAttention(nn.Module):
+    """Multi-head attention of each token to its k neighbours with relative-position keys.
+
+    Parameters in nn.MultiheadAttention's layout (``in_proj_weight [3d,d]``, ``in_proj_bias``,
+    ``out_proj``) so official weights map one to one.
+    """
+
+    def __init__(self, dim: int, heads: int, impl: str = "factorized") -> None:
+        super().__init__()
+        if dim % heads:
+            raise InputError(f"fusion dim: expected a multiple of heads={heads}, got {dim}")
+        if impl not in KNN_ATTENTION:
+            raise InputError(f"impl: expected one of {sorted(KNN_ATTENTION)}, got {impl!r}")
+        self.heads = heads
+        self.impl = impl
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * dim, dim))
+        self.in_proj_bias = nn.Parameter(torch.zeros(3 * dim))
+        self.out_proj = nn.Linear(dim, dim)
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.xavier_uniform_(self.out_proj.weight)
+        nn.init.zeros_(self.out_proj.bias)
+
+    def forward(self, query: torch.Tensor, feats: torch.Tensor, neighbors: torch.Tensor,
+                key_pos: torch.Tensor) -> torch.Tensor:
+        """query: [N,d]; feats: [N,d] (keys/values before projection); neighbors: [N,k];
+        key_pos: [N,k,d]. Returns [N,d]."""
+        return KNN_ATTENTION[self.impl](query, feats, neighbors, key_pos, self.in_proj_weight,
+                                        self.in_proj_bias, self.out_proj.weight, self.out_proj.bias,
+                                        self.heads)
+
+
+class CrossViewLayer(nn.Module):
+    """x = x + Attn(LN(x) + qpos, keys x_j + kpos_ij, values x_j); x = x + FFN(LN(x)); x = LN(x)."""
+
+    def __init__(self, dim: int, heads: int, ffn_dim: int) -> None:
+        super().__init__()
+        self.attn = KNNAttention(dim, heads)
+        self.norm = nn.LayerNorm(dim)
+        self.ffn = FFNLayer(dim, ffn_dim, normalize_before=True)
+        self.norm_out = nn.LayerNorm(dim)
+
+    def forward(self, x: torch.Tensor, neighbors: torch.Tensor, key_pos: torch.Tensor,
+                query_pos: torch.Tensor) -> torch.Tensor:
+        """x: [N,d]; neighbors: [N,k]; key_pos: [N,k,d]; query_pos: [d]. Returns [N,d]."""
+        x = x + self.attn(self.norm(x) + query_pos, x, neighbors, key_pos)
+        return self.norm_out(self.ffn(x))
+
+
+class CrossViewAttention(nn.Module):
+    """A stack of 3D layers over one level's voxels, sharing the relative-position MLP and
+    the neighbours (ODIN's cross-view block)."""
+
+    def __init__(self, dim: int, num_layers: int, *, heads: int = 8, ffn_dim: int | None = None,
+                 k: int = 8) -> None:
+        super().__init__()
+        self.k = k
+        self.pe_layer = relative_position_mlp(dim)
+        self.layers = nn.ModuleList(CrossViewLayer(dim, heads, ffn_dim or 4 * dim) for _ in range(num_layers))
+
+    def forward_tokens(self, tokens: torch.Tensor, xyz: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
+        """tokens: [N,d] voxel features; xyz: [N,3]; neighbors: [N,k] (-1 = none). Returns [N,d]."""
+        found = neighbors >= 0
+        relative = xyz[neighbors.clamp(min=0)] - xyz[:, None]  # [N,k,3], p_j - p_i
+        relative = torch.where(found[..., None], relative, torch.zeros_like(relative))
+        key_pos = self.pe_layer(relative)  # [N,k,d]
+        query_pos = self.pe_layer(xyz.new_zeros(1, 3))[0]  # [d]
+        for layer in self.layers:
+            tokens = layer(tokens, neighbors, key_pos, query_pos)
+        return tokens
+
+    def forward(self, maps: torch.Tensor, level: VoxelLevel) -> torch.Tensor:
+        """maps: [V,d,h,w] -> [V,d,h,w]; pixels without depth are returned unchanged."""
+        rows = level.maps_to_rows(maps)
+        if level.num_voxels == 0:
+            return maps
+        tokens = self.forward_tokens(level.pool(rows), level.voxel_xyz, level.neighbors(self.k))
+        return level.rows_to_maps(level.scatter_back(tokens, rows))
+
+
+def _groups(channels: int) -> int:
+    return math.gcd(32, channels)
+
+
+class CrossViewFusion(nn.Module):
+    """Backbone-stage fusion: x + [valid] * GN(conv1x1(CrossView(GN(conv1x1(x)))))."""
+
+    def __init__(self, in_channels: int, dim: int, num_layers: int, *, heads: int = 8,
+                 ffn_dim: int | None = None, k: int = 8) -> None:
+        super().__init__()
+        self.res_to_trans = nn.Sequential(nn.Conv2d(in_channels, dim, 1), nn.GroupNorm(_groups(dim), dim))
+        self.cross_view_attn = CrossViewAttention(dim, num_layers, heads=heads, ffn_dim=ffn_dim, k=k)
+        self.trans_to_res = nn.Sequential(nn.Conv2d(dim, in_channels, 1),
+                                          nn.GroupNorm(_groups(in_channels), in_channels))
+        for conv in (self.res_to_trans[0], self.trans_to_res[0]):
+            nn.init.kaiming_uniform_(conv.weight, a=1)  # detectron2's c2_xavier_fill
+            nn.init.zeros_(conv.bias)
+
+    def forward(self, maps: torch.Tensor, level: VoxelLevel) -> torch.Tensor:
+        """maps: [V,C,h,w] -> [V,C,h,w]."""
+        mixed = self.trans_to_res(self.cross_view_attn(self.res_to_trans(maps), level))
+        valid = level.pixel_valid.view(level.shape)[:, None].to(maps.dtype)  # [V,1,h,w]
+        return maps + mixed * valid
+
+
+__all__ = [
+    "FUSION_MODES",
+    "CrossViewAttention",
+    "CrossViewFusion",
+    "CrossViewLayer",
+    "FusionConfig",
+    "KNNAttention",
+    "VoxelLevel",
+    "build_voxel_level",
+    "frame_origins",
+    "knn_attention_factorized",
+    "knn_attention_reference",
+    "relative_position_mlp",
+]

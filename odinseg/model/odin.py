@@ -1,0 +1,329 @@
+"""ODIN: one model for 2D images and posed multi-view RGB-D scenes (Jain et al., CVPR 2024).
+
+Data flow (DESIGN.md section 1), 3D mode on a :class:`SceneBatch`:
+ImageNet normalisation and padding to a multiple of 32 -> backbone res2..res5 with a
+cross-view fusion block after res3, res4 and res5 (``backbone_fusion``) -> deformable pixel
+decoder over strides 32/16/8 -> one 3D layer per scale (``decoder_fusion``) -> the stride-4
+level on the target voxels (IDW of the stride-8 voxel features + the unprojected res2 skip,
+the pixel decoder's output convs) -> segment pooling -> the shared mask decoder over the
+voxels of strides 32/16/8. 2D mode on an :class:`ImageBatch` (or a SceneBatch's colour with
+``mode="2d"``) skips every 3D layer and never reads depth or poses: bilinear upsampling to
+stride 4 and a per-pixel mask decoder, with the same weights otherwise.
+
+``forward = forward_head(forward_features(batch))``: the split lets training reuse the
+visual features (e.g. several class heads) and lets tools inspect them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from odinseg.errors import InputError
+from odinseg.geometry import unproject
+from odinseg.model.backbone import BackboneConfig, build_backbone, freeze_stages
+from odinseg.model.batch import ImageBatch, SceneBatch
+from odinseg.model.fusion import (
+    FUSION_MODES,
+    CrossViewAttention,
+    CrossViewFusion,
+    FusionConfig,
+    VoxelLevel,
+    build_voxel_level,
+    frame_origins,
+)
+from odinseg.model.mask_decoder import (
+    ClassHead,
+    DecoderLevel3D,
+    MaskDecoder,
+    MaskDecoderConfig,
+    MaskTargets3D,
+    TextTokens,
+)
+from odinseg.model.pixel_decoder import PixelDecoder, PixelDecoderConfig
+from odinseg.model.target import (
+    TargetConfig,
+    TargetTokens,
+    build_targets,
+    pool_tokens,
+    transfer_to_targets,
+)
+
+FUSED_STAGES = ("res3", "res4", "res5")
+STAGE_STRIDES = {"res2": 4, "res3": 8, "res4": 16, "res5": 32}
+DECODER_STRIDES = (32, 16, 8)
+
+
+@dataclass
+class ODINConfig:
+    """The whole model: one typed config per component.
+
+    num_classes: C (the class head predicts C + 1, the last being no-object).
+    freeze_backbone: freeze the backbone and the pixel decoder's input projections and
+        deformable encoder (the paper's ablation); the 3D layers stay trainable.
+    size_divisibility: images are padded (bottom/right) to a multiple of this.
+    pixel_mean / pixel_std: ImageNet statistics in 0-255 RGB, applied inside the model.
+    """
+
+    num_classes: int = 20
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    pixel_decoder: PixelDecoderConfig = field(default_factory=PixelDecoderConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    decoder: MaskDecoderConfig = field(default_factory=MaskDecoderConfig)
+    target: TargetConfig = field(default_factory=TargetConfig)
+    freeze_backbone: bool = False
+    size_divisibility: int = 32
+    pixel_mean: tuple[float, float, float] = (123.675, 116.28, 103.53)
+    pixel_std: tuple[float, float, float] = (58.395, 57.12, 57.375)
+
+
+@dataclass
+class ODINOutput:
+    """Predictions of every decoder output (L = decoder layers + 1; the last is final).
+
+    class_logits: [L,B,Q,C+1] (last column = no object).
+    mask_logits: 2D ``[L,B,Q,h,w]`` at stride 4 of the padded input (``padded_hw``, the
+        input size ``image_hw``); 3D a per-scene list of ``[L,Q,T_b]`` over target tokens
+        (segments when segments are given, else 2 cm target voxels).
+    3D only: ``point_to_token[b] [M_b]`` maps every target point to its token;
+        ``target_points[b] [M_b,3]`` (world frame) are the given points or, without points,
+        the 2 cm sensor voxel centres; ``point_to_voxel[b]`` / ``voxel_to_token[b]`` expose
+        the 2 cm target voxels in between (ground-truth segment masks are built from them).
+    """
+
+    class_logits: torch.Tensor
+    mask_logits: torch.Tensor | list[torch.Tensor]
+    padded_hw: tuple[int, int] | None = None
+    image_hw: tuple[int, int] | None = None
+    point_to_token: list[torch.Tensor] | None = None
+    target_points: list[torch.Tensor] | None = None
+    point_to_voxel: list[torch.Tensor] | None = None
+    voxel_to_token: list[torch.Tensor] | None = None
+
+    @property
+    def is_3d(self) -> bool:
+        return isinstance(self.mask_logits, list)
+
+
+@dataclass
+class ODINFeatures:
+    """Everything the mask decoder reads (``ODIN.forward_features``'s result).
+
+    2D: ``multi_scale`` maps [B,d,h,w] at strides 32, 16, 8 and ``mask_features [B,m,h4,w4]``.
+    3D: ``levels`` (decoder tokens of strides 32, 16, 8), ``mask_targets`` (per-scene token
+    features) and ``targets`` (the target voxels/tokens), ``origins [B,3]`` of the internal
+    frames, ``target_points`` world-frame target points per scene.
+    """
+
+    mode: Literal["2d", "3d"]
+    image_hw: tuple[int, int]
+    padded_hw: tuple[int, int]
+    multi_scale: list[torch.Tensor] | None = None
+    mask_features: torch.Tensor | None = None
+    levels: list[DecoderLevel3D] | None = None
+    mask_targets: MaskTargets3D | None = None
+    targets: TargetTokens | None = None
+    origins: torch.Tensor | None = None
+    target_points: list[torch.Tensor] | None = None
+
+
+class ODIN(nn.Module):
+    """ODIN (see the module docstring). ``forward(batch, *, mode=None, text=None,
+    generator=None) -> ODINOutput``; ``mode`` defaults to "2d" for an ImageBatch and "3d"
+    for a SceneBatch."""
+
+    def __init__(self, config: ODINConfig, *, class_head: ClassHead | None = None) -> None:
+        super().__init__()
+        if config.fusion.mode not in FUSION_MODES:
+            raise InputError(f"fusion.mode: expected one of {FUSION_MODES}, got {config.fusion.mode!r}")
+        if config.size_divisibility % 32:
+            raise InputError(f"size_divisibility: expected a multiple of 32, got {config.size_divisibility}")
+        if config.pixel_decoder.output_conv_kernel != 1:
+            raise InputError("pixel_decoder.output_conv_kernel: ODIN's 3D stride-4 level runs on target "
+                             "points and needs 1 (a 1x1 conv), got "
+                             f"{config.pixel_decoder.output_conv_kernel}")
+        if config.pixel_decoder.mask_dim != config.decoder.mask_dim:
+            raise InputError(f"decoder.mask_dim: expected pixel_decoder.mask_dim = "
+                             f"{config.pixel_decoder.mask_dim}, got {config.decoder.mask_dim}")
+        self.config = config
+        fusion = config.fusion
+        self.backbone = build_backbone(config.backbone)
+        channels = self.backbone.out_channels
+        self.pixel_decoder = PixelDecoder(config.pixel_decoder, channels)
+        dim = config.pixel_decoder.dim
+        self.backbone_fusion = nn.ModuleDict({
+            name: CrossViewFusion(channels[name], fusion.dim, layers, heads=fusion.heads,
+                                  ffn_dim=fusion.ffn_dim, k=fusion.k)
+            for name, layers in zip(FUSED_STAGES, fusion.backbone_layers)
+            if fusion.mode == "interleaved" and layers > 0
+        })
+        self.decoder_fusion = nn.ModuleList(
+            CrossViewAttention(dim, fusion.decoder_layers, heads=fusion.heads, ffn_dim=fusion.ffn_dim, k=fusion.k)
+            for _ in DECODER_STRIDES
+        ) if fusion.mode != "none" and fusion.decoder_layers > 0 else None
+        self.mask_decoder = MaskDecoder(config.decoder, in_channels=dim, num_classes=config.num_classes,
+                                        class_head=class_head)
+        self.register_buffer("pixel_mean", torch.tensor(config.pixel_mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(config.pixel_std).view(1, 3, 1, 1), persistent=False)
+        if config.freeze_backbone:
+            self.freeze_backbone()
+
+    def freeze_backbone(self) -> None:
+        """Stop gradients of the backbone and of the pixel decoder's input projections, level
+        embedding and deformable encoder (ODIN's frozen-backbone ablation)."""
+        freeze_stages(self.backbone, 5)
+        frozen = [self.backbone, self.pixel_decoder.input_proj, self.pixel_decoder.encoder]
+        for module in frozen:
+            for parameter in module.parameters():
+                parameter.requires_grad_(False)
+        self.pixel_decoder.level_embed.requires_grad_(False)
+
+    def three_d_modules(self) -> list[nn.Module]:
+        """The modules only 3D mode uses (2D mode gives them no gradient)."""
+        modules: list[nn.Module] = [self.mask_decoder.pe_layer, *self.backbone_fusion.values()]
+        if self.decoder_fusion is not None:
+            modules.append(self.decoder_fusion)
+        return modules
+
+    # ------------------------------------------------------------------ input
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.pixel_mean.dtype
+
+    def _normalise(self, rgb: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int], tuple[int, int]]:
+        """uint8 [N,3,H,W] -> normalised, zero-padded [N,3,Hp,Wp]; (H, W); (Hp, Wp)."""
+        height, width = rgb.shape[-2:]
+        div = self.config.size_divisibility
+        padded = (-(-height // div) * div, -(-width // div) * div)
+        x = (rgb.to(self.dtype) - self.pixel_mean) / self.pixel_std
+        x = F.pad(x, (0, padded[1] - width, 0, padded[0] - height))
+        return x, (height, width), padded
+
+    # ------------------------------------------------------------------ forward
+
+    def forward(
+        self,
+        batch: ImageBatch | SceneBatch,
+        *,
+        mode: Literal["2d", "3d"] | None = None,
+        text: TextTokens | None = None,
+        generator: torch.Generator | None = None,
+    ) -> ODINOutput:
+        return self.forward_head(self.forward_features(batch, mode=mode), text=text, generator=generator)
+
+    def forward_features(self, batch: ImageBatch | SceneBatch, *,
+                         mode: Literal["2d", "3d"] | None = None) -> ODINFeatures:
+        if mode is None:
+            mode = "3d" if isinstance(batch, SceneBatch) else "2d"
+        if mode == "2d":
+            if not isinstance(batch, (ImageBatch, SceneBatch)):
+                raise InputError(f"batch: expected an ImageBatch or SceneBatch, got {type(batch).__name__}")
+            return self._features_2d(batch.rgb)
+        if mode != "3d":
+            raise InputError(f"mode: expected '2d' or '3d', got {mode!r}")
+        if not isinstance(batch, SceneBatch):
+            raise InputError(f"batch: 3D mode needs a SceneBatch (depth and poses), got {type(batch).__name__}")
+        return self._features_3d(batch)
+
+    def forward_head(self, features: ODINFeatures, *, text: TextTokens | None = None,
+                     generator: torch.Generator | None = None) -> ODINOutput:
+        if features.mode == "2d":
+            class_logits, mask_logits = self.mask_decoder.forward_2d(
+                features.multi_scale, features.mask_features, text=text)
+            return ODINOutput(class_logits=class_logits, mask_logits=mask_logits,
+                              padded_hw=features.padded_hw, image_hw=features.image_hw)
+        class_logits, mask_logits = self.mask_decoder.forward_3d(
+            features.levels, features.mask_targets, text=text, generator=generator)
+        targets = features.targets
+        return ODINOutput(class_logits=class_logits, mask_logits=mask_logits,
+                          padded_hw=features.padded_hw, image_hw=features.image_hw,
+                          point_to_token=targets.point_to_token, target_points=features.target_points,
+                          point_to_voxel=targets.point_to_voxel, voxel_to_token=targets.voxel_to_token)
+
+    def _features_2d(self, rgb: torch.Tensor) -> ODINFeatures:
+        x, image_hw, padded_hw = self._normalise(rgb)
+        mask_features, multi_scale = self.pixel_decoder(self.backbone(x))
+        return ODINFeatures(mode="2d", image_hw=image_hw, padded_hw=padded_hw,
+                            multi_scale=multi_scale, mask_features=mask_features)
+
+    def _levels(self, batch: SceneBatch, padded_hw: tuple[int, int]) -> tuple[dict[int, VoxelLevel], torch.Tensor]:
+        """Voxel levels of strides 4, 8, 16, 32 in each scene's internal frame, and the origins [B,3]."""
+        height, width = batch.depth.shape[-2:]
+        depth = F.pad(batch.depth.to(torch.float64), (0, padded_hw[1] - width, 0, padded_hw[0] - height))
+        xyz, valid = unproject(depth, batch.intrinsics.to(torch.float64), batch.cam_to_world.to(torch.float64),
+                               stride=4)  # [V,Hp/4,Wp/4,3]
+        origins = frame_origins(xyz, valid, batch.view_offsets, batch.points, batch.point_offsets)
+        per_view = origins.repeat_interleave(batch.view_offsets.diff(), dim=0)  # [V,3]
+        xyz = xyz - per_view[:, None, None, :]
+        levels = {}
+        for stride in (4, 8, 16, 32):
+            step = stride // 4  # the stride-s sample of a cell is the stride-4 sample at (step*i, step*j)
+            levels[stride] = build_voxel_level(
+                xyz[:, ::step, ::step], valid[:, ::step, ::step], batch.view_offsets, stride=stride,
+                voxel_size=self.config.fusion.voxel_size(stride), dtype=self.dtype)
+        return levels, origins
+
+    def _features_3d(self, batch: SceneBatch) -> ODINFeatures:
+        x, image_hw, padded_hw = self._normalise(batch.rgb)
+        levels, origins = self._levels(batch, padded_hw)
+
+        def stage_hook(name: str, feat: torch.Tensor) -> torch.Tensor:
+            if name in self.backbone_fusion:
+                return self.backbone_fusion[name](feat, levels[STAGE_STRIDES[name]])
+            return feat
+
+        features = self.backbone(x, stage_hook=stage_hook)
+        multi_scale = self.pixel_decoder.forward_encoder(features)
+        if self.decoder_fusion is not None:
+            multi_scale = [layer(maps, levels[stride])
+                           for layer, maps, stride in zip(self.decoder_fusion, multi_scale, DECODER_STRIDES)]
+
+        points = None
+        if batch.points is not None:
+            per_point = origins.repeat_interleave(batch.point_offsets.diff(), dim=0)
+            points = batch.points.to(torch.float64) - per_point
+        targets = build_targets(levels[4], points=points, point_offsets=batch.point_offsets,
+                                segments=batch.segments, voxel_size=self.config.target.voxel_size,
+                                dtype=self.dtype)
+        k = self.config.target.k
+        stride8, stride4 = levels[8], levels[4]
+        upsampled = transfer_to_targets(targets, stride8, stride8.pool(stride8.maps_to_rows(multi_scale[2])), k)
+        skip = transfer_to_targets(targets, stride4, stride4.pool(stride4.maps_to_rows(features["res2"])), k)
+        bounds = targets.voxel_offsets.tolist()
+        voxel_feats = torch.cat([
+            # the stride-4 level as a [1,C,T_b,1] "image": 1x1 convs, GroupNorm over the scene's voxels
+            self.pixel_decoder.forward_output(skip[s:e].T[None, :, :, None], upsampled[s:e].T[None, :, :, None])
+            [0, :, :, 0].T
+            for s, e in zip(bounds, bounds[1:])
+        ])  # [sum Tv_b, mask_dim]
+        mask_targets = MaskTargets3D(token_feats=pool_tokens(targets, voxel_feats),
+                                     voxel_to_token=targets.voxel_to_token, voxel_xyz=targets.voxel_xyz,
+                                     voxel_offsets=targets.voxel_offsets)
+        decoder_levels = []
+        for maps, stride in zip(multi_scale, DECODER_STRIDES):
+            level = levels[stride]
+            valid = level.pixel_valid
+            decoder_levels.append(DecoderLevel3D(
+                feats=level.pool(level.maps_to_rows(maps)), xyz=level.voxel_xyz, offsets=level.voxel_offsets,
+                pixel_xyz=level.pixel_xyz[valid], pixel_to_voxel=level.pixel_to_voxel[valid],
+                pixel_offsets=_valid_offsets(valid, level.pixel_offsets)))
+
+        if batch.points is not None:
+            target_points = [batch.points[batch.points_of(b)] for b in range(batch.num_scenes)]
+        else:
+            target_points = [(targets.voxel_xyz[s:e].to(torch.float64) + origins[b]).to(batch.depth.dtype)
+                             for b, (s, e) in enumerate(zip(bounds, bounds[1:]))]
+        return ODINFeatures(mode="3d", image_hw=image_hw, padded_hw=padded_hw, levels=decoder_levels,
+                            mask_targets=mask_targets, targets=targets, origins=origins,
+                            target_points=target_points)
+
+
+def _valid_offsets(valid: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """Offsets [B+1] of the valid rows, given the offsets of all rows."""
+    counts = torch.stack([valid[s:e].sum() for s, e in zip(offsets.tolist(), offsets.tolist()[1:])])
+    return torch.cat([counts.new_zeros(1), counts.cumsum(0)])

@@ -1,0 +1,45 @@
+"""Model presets: the paper's ODIN-R50 and ODIN-SwinB, and the CPU-sized ``odin_tiny``.
+
+Each returns an :class:`ODINConfig` (override fields with ``odinseg.config.apply_overrides``).
+Paper defaults (DESIGN.md section 1): d = 256, 3D fusion 2/6/2 layers after res3/res4/res5
+and one per pixel-decoder scale, 6 deformable layers (8 heads, 4 points, FFN 1024), 9
+decoder layers with 100 queries and FFN 2048. ``odin_tiny`` (DESIGN.md section 6) is the
+shipped demo / test model: ResNet-18 (or MobileNetV2), d = 96, fusion 1/2/1, 3 deformable
+layers, 6 decoder layers, 50 queries; it is meant for 120x160 input (``TINY_IMAGE_SIZE``).
+"""
+
+from __future__ import annotations
+
+from odinseg.model.backbone import BackboneConfig
+from odinseg.model.fusion import FusionConfig
+from odinseg.model.mask_decoder import MaskDecoderConfig
+from odinseg.model.odin import ODINConfig
+from odinseg.model.pixel_decoder import PixelDecoderConfig
+
+TINY_IMAGE_SIZE = (120, 160)  # (H, W) the tiny preset is trained and tested at
+
+
+def odin_r50(num_classes: int = 20, *, backbone_weights: str = "") -> ODINConfig:
+    """ODIN-R50: ResNet-50 (frozen BN), paper defaults."""
+    return ODINConfig(num_classes=num_classes,
+                      backbone=BackboneConfig(name="resnet50", weights=backbone_weights))
+
+
+def odin_swin_b(num_classes: int = 20, *, backbone_weights: str = "") -> ODINConfig:
+    """ODIN-SwinB: Swin-B (embed 128, depths 2/2/18/2, window 12, drop path 0.3), paper defaults."""
+    return ODINConfig(num_classes=num_classes,
+                      backbone=BackboneConfig(name="swin_base", weights=backbone_weights))
+
+
+def odin_tiny(num_classes: int = 20, *, backbone: str = "resnet18", backbone_weights: str = "",
+              dim: int = 96) -> ODINConfig:
+    """The small CPU preset (``backbone``: "resnet18" or "mobilenet_v2"; ``dim`` 96-128)."""
+    return ODINConfig(
+        num_classes=num_classes,
+        backbone=BackboneConfig(name=backbone, weights=backbone_weights),
+        pixel_decoder=PixelDecoderConfig(dim=dim, mask_dim=dim, num_layers=3, num_heads=8, num_points=4,
+                                         ffn_dim=4 * dim),
+        fusion=FusionConfig(dim=dim, heads=8, backbone_layers=(1, 2, 1), decoder_layers=1),
+        decoder=MaskDecoderConfig(dim=dim, heads=8, ffn_dim=4 * dim, num_queries=50, layers=6,
+                                  mask_dim=dim),
+    )
