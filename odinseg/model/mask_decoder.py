@@ -374,8 +374,7 @@ class MaskDecoder(nn.Module):
             memory, pos = memories[level]
             with torch.no_grad():
                 resized = F.interpolate(masks[-1], size=sizes[level], mode="bilinear", align_corners=False)
-                mask = resized.flatten(2) < 0  # sigmoid < 0.5, [B,Q,h*w]
-                mask = mask & ~mask.all(-1, keepdim=True)  # a fully masked query attends everywhere
+                mask = finalize_attention_mask(resized.flatten(2) < 0)  # sigmoid < 0.5, [B,Q,h*w]
             output = self._layer(i, output, query_pos, memory, pos, mask, None, None, text)
             predict(output)
         return torch.stack(classes), torch.stack(masks)
@@ -433,13 +432,10 @@ class MaskDecoder(nn.Module):
             memory, key_padding = pad_by_offsets(tokens[torch.cat(rows)], _offsets_of(rows))
             pos_padded, _ = pad_by_offsets(pos[torch.cat(rows)], _offsets_of(rows))
             with torch.no_grad():
-                mask = self._mask_3d(masks[-1], targets, interpolation[level], rows, lv.offsets,
-                                     key_padding.shape[1])
-                mask = mask | key_padding[:, None, :]
-                fully = mask.all(-1, keepdim=True)  # [B,Q,1]
-                mask = torch.where(fully, key_padding[:, None, :], mask)
-                empty = key_padding.all(-1)  # scenes without tokens at this level
-                mask = mask & ~empty[:, None, None]
+                mask = attention_mask_3d(masks[-1], targets.voxel_to_token, interpolation[level], rows,
+                                         key_padding.shape[1])
+                mask = finalize_attention_mask(mask, key_padding)
+            empty = key_padding.all(-1)  # scenes without tokens at this level: no update
             output = self._layer(i, output, query_pos, memory, pos_padded, mask, None, ~empty, text)
             predict(output)
         per_scene = [torch.stack([m[b] for m in masks]) for b in range(batch)]
@@ -460,29 +456,44 @@ class MaskDecoder(nn.Module):
                 rows.append(torch.arange(start, end, device=offsets.device))
         return rows
 
-    @staticmethod
-    def _mask_3d(
-        logits: list[torch.Tensor],
-        targets: MaskTargets3D,
-        interpolation: tuple[torch.Tensor, torch.Tensor],
-        rows: list[torch.Tensor],
-        offsets: torch.Tensor,
-        width: int,
-    ) -> torch.Tensor:
-        """Attention mask [B,Q,width] (True = masked) of the chosen tokens: the target-token
-        logits of each scene broadcast to its target voxels, IDW-interpolated onto the tokens."""
-        neighbors, weights = interpolation
-        out = []
-        for b, scene_rows in enumerate(rows):
-            voxel_logits = logits[b][:, targets.voxel_to_token[b]]  # [Q,Tv_b]
-            idx = neighbors[scene_rows]  # [n,k]
-            w = weights[scene_rows].to(voxel_logits.dtype)  # [n,k]
-            value = voxel_logits.new_zeros(voxel_logits.shape[0], idx.shape[0])  # [Q,n]
-            for j in range(idx.shape[1]):
-                value = value + w[:, j] * voxel_logits[:, idx[:, j]]
-            masked = value < 0
-            out.append(F.pad(masked, (0, width - masked.shape[1]), value=True))
-        return torch.stack(out)
+
+def attention_mask_3d(
+    logits: list[torch.Tensor],
+    voxel_to_token: list[torch.Tensor],
+    interpolation: tuple[torch.Tensor, torch.Tensor],
+    rows: list[torch.Tensor],
+    width: int,
+) -> torch.Tensor:
+    """Attention mask [B,Q,width] (True = masked, padding True) of the chosen level tokens.
+
+    logits[b]: [Q,T_b] target-token mask logits of scene b; voxel_to_token[b]: [Tv_b];
+    interpolation: (neighbors [N,k] scene-local target voxels, weights [N,k]) of every level
+    token; rows[b]: the level tokens (global rows) scene b attends to. Each token reads the
+    IDW mix of its neighbouring target voxels' logits; masked where that is < 0.
+    """
+    neighbors, weights = interpolation
+    out = []
+    for b, scene_rows in enumerate(rows):
+        voxel_logits = logits[b][:, voxel_to_token[b]]  # [Q,Tv_b]
+        idx = neighbors[scene_rows]  # [n,k]
+        w = weights[scene_rows].to(voxel_logits.dtype)  # [n,k]
+        value = voxel_logits.new_zeros(voxel_logits.shape[0], idx.shape[0])  # [Q,n]
+        for j in range(idx.shape[1]):
+            value = value + w[:, j] * voxel_logits[:, idx[:, j]]
+        out.append(F.pad(value < 0, (0, width - idx.shape[0]), value=True))
+    return torch.stack(out)
+
+
+def finalize_attention_mask(mask: torch.Tensor, key_padding: torch.Tensor | None = None) -> torch.Tensor:
+    """mask [B,Q,N] (True = masked) with padding [B,N] masked too; a query whose every real
+    token is masked attends to all real tokens; a batch row without real tokens attends to
+    everything (its update is dropped by the caller), so no softmax row is empty."""
+    if key_padding is None:
+        return mask & ~mask.all(-1, keepdim=True)
+    padding = key_padding[:, None, :]  # [B,1,N]
+    mask = mask | padding
+    mask = torch.where(mask.all(-1, keepdim=True), padding.expand_as(mask), mask)
+    return mask & ~key_padding.all(-1)[:, None, None]
 
 
 def _offsets_of(rows: list[torch.Tensor]) -> torch.Tensor:
@@ -502,6 +513,8 @@ __all__ = [
     "MaskTargets3D",
     "SelfAttentionLayer",
     "TextTokens",
+    "attention_mask_3d",
+    "finalize_attention_mask",
     "idw_weights",
     "pad_by_offsets",
 ]
