@@ -220,17 +220,18 @@ def apply_overrides(config: T, overrides: Sequence[str]) -> T:
                     hint = options[0]
             elif typing.get_origin(hint) is dict:
                 hint = typing.get_args(hint)[1] if typing.get_args(hint) else Any
+            elif hint is Any and isinstance(node, dict):
+                pass  # free-form mapping (checked later by whoever reads it)
             else:
                 raise InputError(f"config key '{'.'.join(parts[:depth])}' has no sub-key '{part}'")
             if depth == len(parts) - 1:
                 node[part] = value
             else:
                 if node.get(part) is None:
-                    if not _is_dataclass_type(hint):
-                        node[part] = {}
-                    else:
-                        node[part] = config_to_dict(hint())
+                    node[part] = config_to_dict(hint()) if _is_dataclass_type(hint) else {}
                 node = node[part]
+                if not isinstance(node, dict):
+                    raise InputError(f"config key '{dotted}' has no sub-key '{parts[depth + 1]}'")
     return config_from_dict(type(config), data)
 
 

@@ -114,6 +114,22 @@ def test_token_masks_vs_brute_force():
     assert half.tolist() == [[0.0], [0.0]]
 
 
+def test_token_masks_through_voxels_vs_brute_force():
+    g = torch.Generator().manual_seed(1)
+    point_to_voxel = torch.randint(0, 20, (120,), generator=g)
+    voxel_to_token = torch.randint(0, 6, (20,), generator=g)
+    point_instance = torch.randint(-1, 3, (120,), generator=g)
+    masks = token_masks(point_instance, voxel_to_token[point_to_voxel], 6, 3,
+                        point_to_voxel=point_to_voxel, voxel_to_token=voxel_to_token)
+    voxel_instance = []
+    for v in range(20):
+        members = [int(i) for i, vox in zip(point_instance, point_to_voxel) if int(vox) == v]
+        winners = [k for k in range(3) if members and members.count(k) > len(members) / 2]
+        voxel_instance.append(winners[0] if winners else -1)
+    expected = ref_token_masks(torch.tensor(voxel_instance), voxel_to_token, 6, 3)
+    assert masks.tolist() == expected
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_3d_losses_match_float64_reference(seed):
     cfg = LossConfig()

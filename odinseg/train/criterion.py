@@ -58,7 +58,8 @@ class Targets:
     classes: [G] int64 in [0, C). 2D samples: ``masks [G,H,W]`` bool at the model input's
     resolution (the criterion pads them to the padded input). 3D samples:
     ``point_instance [M]`` int64, the index into ``classes`` of every target point's
-    instance (-1 = none); token masks follow from ``ODINOutput.point_to_token``.
+    instance (-1 = none); token masks follow from ``ODINOutput.point_to_token`` (and its
+    ``point_to_voxel`` / ``voxel_to_token`` when present, see :func:`token_masks`).
     """
 
     classes: torch.Tensor
@@ -94,23 +95,39 @@ def dice_loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     return 1.0 - (numerator + 1.0) / (denominator + 1.0)
 
 
+def _majority_masks(members: torch.Tensor, groups: torch.Tensor, num_groups: int,
+                    num_instances: int) -> torch.Tensor:
+    """[G, num_groups] float: group j belongs to instance g when more than half of its members do.
+
+    members: [N] instance index of every member (-1 = none); groups: [N] group of every member.
+    """
+    per_group = torch.bincount(groups, minlength=num_groups)  # [num_groups]
+    labelled = members >= 0
+    flat = members[labelled] * num_groups + groups[labelled]
+    counts = torch.bincount(flat, minlength=num_instances * num_groups)[: num_instances * num_groups]
+    return (2 * counts.view(num_instances, num_groups) > per_group[None]).to(torch.float32)
+
+
 def token_masks(point_instance: torch.Tensor, point_to_token: torch.Tensor, num_tokens: int,
-                num_instances: int) -> torch.Tensor:
+                num_instances: int, *, point_to_voxel: torch.Tensor | None = None,
+                voxel_to_token: torch.Tensor | None = None) -> torch.Tensor:
     """Ground-truth token masks from per-point instances (DESIGN.md section 1 item 5).
 
-    A token belongs to instance g when more than half of its target points do.
-    point_instance: [M] in [-1, G); point_to_token: [M] in [0, T) (-1 = no token)
-    -> masks [G, T] float (0/1).
+    With the 2 cm target voxels (``point_to_voxel [M]``, ``voxel_to_token [Tv]``): a voxel
+    belongs to instance g when more than half of its points do, and a token (segment) when
+    more than half of its voxels do (the segment's mean of the voxel masks, thresholded at
+    0.5). Without them, a token belongs to g when more than half of its points do.
+    point_instance: [M] in [-1, G); point_to_token: [M] in [0, T) -> masks [G, T] float (0/1).
     """
     device = point_to_token.device
     point_instance = point_instance.to(device)
-    has_token = point_to_token >= 0
-    counts_per_token = torch.bincount(point_to_token[has_token], minlength=num_tokens)  # [T]
-    labelled = has_token & (point_instance >= 0)
-    flat = point_instance[labelled] * num_tokens + point_to_token[labelled]
-    counts = torch.bincount(flat, minlength=num_instances * num_tokens)[: num_instances * num_tokens]
-    counts = counts.view(num_instances, num_tokens)  # [G, T]
-    return (2 * counts > counts_per_token[None]).to(torch.float32)
+    if point_to_voxel is None or voxel_to_token is None:
+        return _majority_masks(point_instance, point_to_token, num_tokens, num_instances)
+    num_voxels = voxel_to_token.shape[0]
+    voxel_masks = _majority_masks(point_instance, point_to_voxel.to(device), num_voxels, num_instances)
+    # the voxel's instance (-1 = none): at most one instance holds a strict majority
+    voxel_instance = torch.where(voxel_masks.any(0), voxel_masks.argmax(0), -1)
+    return _majority_masks(voxel_instance, voxel_to_token.to(device), num_tokens, num_instances)
 
 
 def _loss_dtype(tensor: torch.Tensor) -> torch.dtype:
@@ -159,7 +176,9 @@ class SetCriterion:
             generator = torch.Generator().manual_seed(int(seed))
             if is_3d:
                 logits = output.mask_logits[b][layers].to(dtype)  # [L', Q, T]
-                classes, masks = self._targets_3d(target, output.point_to_token[b], logits.shape[-1])
+                voxels = [getattr(output, name, None) for name in ("point_to_voxel", "voxel_to_token")]
+                classes, masks = self._targets_3d(target, output.point_to_token[b], logits.shape[-1],
+                                                  *(None if v is None else v[b] for v in voxels))
                 matches, bce, dice = self._masks_3d(class_logits[:, b], logits, classes, masks, generator)
             else:
                 logits = output.mask_logits[layers, b].to(dtype)  # [L', Q, h, w]
@@ -211,7 +230,8 @@ class SetCriterion:
                              f"got values in [{int(classes.min())}, {int(classes.max())}]")
         return classes
 
-    def _targets_3d(self, target: Targets, point_to_token: torch.Tensor, num_tokens: int
+    def _targets_3d(self, target: Targets, point_to_token: torch.Tensor, num_tokens: int,
+                    point_to_voxel: torch.Tensor | None = None, voxel_to_token: torch.Tensor | None = None
                     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(classes [G], token masks [G, T]) with instances that own no token dropped."""
         if target.point_instance is None:
@@ -220,7 +240,8 @@ class SetCriterion:
         if target.point_instance.shape != point_to_token.shape:
             raise InputError(f"point_instance: expected shape {list(point_to_token.shape)} "
                              f"(one per target point), got {list(target.point_instance.shape)}")
-        masks = token_masks(target.point_instance, point_to_token, num_tokens, classes.numel())
+        masks = token_masks(target.point_instance, point_to_token, num_tokens, classes.numel(),
+                            point_to_voxel=point_to_voxel, voxel_to_token=voxel_to_token)
         keep = masks.any(-1)
         return classes[keep], masks[keep]
 

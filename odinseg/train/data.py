@@ -1,0 +1,299 @@
+"""Training data: 3D samples of consecutive frames, 2D samples of single frames, collation.
+
+A 3D sample (DESIGN.md section 1, "Data per sample") is F frames of one scene from a random
+start at a random stride of 1..max_stride, wrapping at the end; the batch's camera-drop count
+then keeps n of them (without replacement, in temporal order). Views are augmented, the mesh
+targets restricted to what the views see and the 3D transform applied
+(:mod:`odinseg.train.augment`). Ground truth per target point comes from the mesh labels:
+every instance (``instance_points`` > 0) whose semantic label is in the class list is a
+target, the rest is void; the criterion turns it into token masks through
+``ODINOutput.point_to_token``.
+
+A 2D sample is one augmented frame with its per-frame instance masks (``instance`` /
+``semantic`` images), for 2D-mode batches.
+
+Every random choice of a sample comes from a ``numpy.random.Generator`` seeded with the
+sample's own seed (:class:`odinseg.train.distributed.SampleKey`), never from global state.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from odinseg.data.classes import ClassList
+from odinseg.data.scene import Scene
+from odinseg.errors import InputError
+from odinseg.train.augment import AugmentConfig, augment_scene, augment_views
+from odinseg.train.criterion import Targets
+from odinseg.train.distributed import SampleKey
+
+
+@dataclass
+class DataConfig:
+    """Where the scenes are and how samples are drawn from them.
+
+    Splits: ``<root>/<split>.txt`` lists scene folder names (one per line; ScanNet's
+    ``scannetv2_train.txt`` style), else ``<root>/<split>/`` holds the scene folders, else
+    every scene folder directly in ``<root>`` is used.
+    """
+
+    root: str = ""
+    classes: str = "scannet20"  # odinseg.data.classes name: scannet20 | scannet200
+    train_split: str = "train"
+    val_split: str = "val"
+    num_frames: int = 25  # F
+    max_stride: int = 4
+    camera_drop_prob: float = 0.5
+    batch_size: int = 6  # 3D samples per process and step
+    image_size: tuple[int, int] | None = None  # (H, W) frames are read at (None: depth size)
+    frame_stride: int = 1  # read every n-th frame of the export
+    inpaint_depth: bool = False
+    use_segments: bool = True
+    num_workers: int = 1
+    cache_scenes: int = 8  # scenes kept in memory per worker (0: read every time)
+    prob_3d: float = 1.0  # joint 2D/3D training: P(3D batch) per step
+    batch_size_2d: int = 16
+    val_max_frames: int | None = None  # frames per validation scene (evenly spaced; None: all)
+    val_max_scenes: int | None = None
+
+
+@dataclass
+class Sample:
+    """One training sample. 3D: ``scene`` (augmented, with target points); 2D: ``rgb [3,H,W]``."""
+
+    targets: Targets
+    seed: int
+    scene_id: str
+    scene: Scene | None = None
+    rgb: torch.Tensor | None = None
+
+
+@dataclass
+class TrainBatch:
+    """A collated batch: ``inputs`` is a SceneBatch (mode "3d") or an ImageBatch (mode "2d")."""
+
+    mode: str
+    inputs: object
+    targets: list[Targets]
+    seeds: list[int]
+    scene_ids: list[str] = field(default_factory=list)
+
+    def to(self, device: torch.device | str) -> TrainBatch:
+        return TrainBatch(self.mode, self.inputs.to(device), [t.to(device) for t in self.targets],
+                          self.seeds, self.scene_ids)
+
+
+def class_list(name: str) -> ClassList:
+    """A class list by name: ``scannet20`` or ``scannet200``."""
+    from odinseg.data import classes
+
+    factories = {"scannet20": classes.scannet20, "scannet200": classes.scannet200}
+    if name not in factories:
+        raise InputError(f"data.classes: unknown class list {name!r} (expected one of {list(factories)})")
+    return factories[name]()
+
+
+def _is_scene_folder(path: Path) -> bool:
+    return path.is_dir() and (path / "color").is_dir() and (path / "pose").is_dir()
+
+
+def list_scenes(root: str | Path, split: str) -> list[Path]:
+    """Scene folders of ``split`` under ``root`` (see :class:`DataConfig`)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError(f"data root {root}: not a folder")
+    listing = root / f"{split}.txt"
+    if split and listing.is_file():
+        names = [line.strip() for line in listing.read_text().splitlines() if line.strip()]
+        folders = [root / name for name in names]
+        missing = [f for f in folders if not _is_scene_folder(f)]
+        if missing:
+            raise InputError(f"{listing}: scene {missing[0].name!r} is not a scene folder under {root}")
+        return folders
+    base = root / split if split and (root / split).is_dir() else root
+    folders = sorted(p for p in base.iterdir() if _is_scene_folder(p))
+    if not folders:
+        raise InputError(f"data root {base}: no scene folders (expected <scene>/color, <scene>/pose, ...)")
+    return folders
+
+
+def sample_frame_indices(num_available: int, num_frames: int, max_stride: int,
+                         rng: np.random.Generator) -> np.ndarray:
+    """F consecutive frames from a random start at a random stride in 1..max_stride, wrapping.
+
+    Returns [num_frames] indices into the scene's frames (repeats when the scene is short).
+    """
+    if num_available <= 0:
+        raise InputError("scene: no frames to sample from")
+    start = int(rng.integers(0, num_available))
+    stride = int(rng.integers(1, max_stride + 1))
+    return (start + stride * np.arange(num_frames)) % num_available
+
+
+def drop_cameras(indices: np.ndarray, num_views: int, rng: np.random.Generator) -> np.ndarray:
+    """Keep ``num_views`` of the frames (without replacement, temporal order); 0 keeps all."""
+    if num_views <= 0 or num_views >= len(indices):
+        return indices
+    keep = np.sort(rng.choice(len(indices), size=num_views, replace=False))
+    return indices[keep]
+
+
+def instance_targets_3d(scene: Scene, classes: ClassList) -> Targets:
+    """Targets of a scene's target points: one per instance whose label is in ``classes``.
+
+    Needs ``instance_points`` and ``semantic_points``. An instance's class is the most common
+    semantic label of its points; points of void instances get -1.
+    """
+    if scene.instance_points is None or scene.semantic_points is None:
+        raise InputError(f"scene {scene.scene_id!r}: training needs per-point instance and semantic "
+                         "labels (mesh, segments and aggregation files)")
+    instance = scene.instance_points
+    semantic = scene.semantic_points
+    lookup = _label_lookup(classes, int(semantic.max()) + 1)
+    ids, inverse = torch.unique(instance, return_inverse=True)
+    target_classes, remap = [], torch.full((len(ids),), -1, dtype=torch.int64)
+    for j, instance_id in enumerate(ids.tolist()):
+        if instance_id == 0:
+            continue
+        labels = semantic[inverse == j]
+        label = int(torch.mode(labels).values)
+        model_class = int(lookup[label])
+        if model_class >= 0:
+            remap[j] = len(target_classes)
+            target_classes.append(model_class)
+    return Targets(classes=torch.tensor(target_classes, dtype=torch.int64), point_instance=remap[inverse])
+
+
+def _label_lookup(classes: ClassList, size: int) -> torch.Tensor:
+    """Dense table dataset label id -> model class index (-1: not in the class list)."""
+    table = torch.full((max(size, max(classes.ids) + 1),), -1, dtype=torch.int64)
+    for index, label_id in enumerate(classes.ids):
+        table[label_id] = index
+    return table
+
+
+def instance_targets_2d(instance: torch.Tensor, semantic: torch.Tensor, classes: ClassList) -> Targets:
+    """Per-frame targets: one mask per instance id > 0 whose most common label is a class.
+
+    instance, semantic: [H,W] int64 -> Targets(classes [G], masks [G,H,W] bool).
+    """
+    lookup = _label_lookup(classes, int(semantic.max()) + 1)
+    target_classes, masks = [], []
+    for instance_id in torch.unique(instance).tolist():
+        if instance_id == 0:
+            continue
+        mask = instance == instance_id
+        model_class = int(lookup[int(torch.mode(semantic[mask]).values)])
+        if model_class >= 0:
+            target_classes.append(model_class)
+            masks.append(mask)
+    height, width = instance.shape
+    return Targets(classes=torch.tensor(target_classes, dtype=torch.int64),
+                   masks=torch.stack(masks) if masks else torch.zeros(0, height, width, dtype=torch.bool))
+
+
+class _SceneCache:
+    """The scenes of a dataset, read on demand and kept in an LRU cache."""
+
+    def __init__(self, folders: list[Path], config: DataConfig, *, load_mesh: bool):
+        self.folders = folders
+        self.config = config
+        self.load_mesh = load_mesh
+        self._cache: collections.OrderedDict[int, Scene] = collections.OrderedDict()
+
+    def __call__(self, index: int) -> Scene:
+        if index in self._cache:
+            self._cache.move_to_end(index)
+            return self._cache[index]
+        from odinseg.data.scannet import read_scannet_scene
+
+        scene = read_scannet_scene(self.folders[index], frame_stride=self.config.frame_stride,
+                                   image_size=self.config.image_size,
+                                   inpaint_depth=self.config.inpaint_depth, load_mesh=self.load_mesh)
+        if self.config.cache_scenes > 0:
+            self._cache[index] = scene
+            while len(self._cache) > self.config.cache_scenes:
+                self._cache.popitem(last=False)
+        return scene
+
+
+class SceneDataset:
+    """3D training samples; indexed by :class:`SampleKey` (see the module docstring)."""
+
+    def __init__(self, folders: list[Path], classes: ClassList, config: DataConfig,
+                 augment: AugmentConfig):
+        if not folders:
+            raise InputError("training scenes: expected at least one scene folder, got none")
+        self.folders = folders
+        self.classes = classes
+        self.config = config
+        self.augment = augment
+        self.read = _SceneCache(folders, config, load_mesh=True)
+
+    def __len__(self) -> int:
+        return len(self.folders)
+
+    def __getitem__(self, key: SampleKey) -> Sample:
+        rng = np.random.default_rng(key.seed)
+        scene = self.read(key.index)
+        if scene.points is None:
+            raise InputError(f"scene {self.folders[key.index]}: 3D training needs the mesh "
+                             "(<scene>_vh_clean_2.ply with segments and aggregation)")
+        indices = sample_frame_indices(scene.num_views, self.config.num_frames, self.config.max_stride, rng)
+        indices = drop_cameras(indices, key.num_views, rng)
+        scene = augment_scene(scene.select_views(torch.from_numpy(indices)), self.augment, rng)
+        targets = instance_targets_3d(scene, self.classes)
+        if not self.config.use_segments:
+            scene = dataclasses.replace(scene, segments=None)
+        return Sample(targets=targets, seed=key.seed, scene_id=scene.scene_id, scene=scene)
+
+
+class ImageDataset:
+    """2D training samples: one frame of a scene with its per-frame instance masks.
+
+    Items are scenes; each sample takes a random frame of its scene (so an epoch sees every
+    scene once, whatever its length).
+    """
+
+    def __init__(self, folders: list[Path], classes: ClassList, config: DataConfig,
+                 augment: AugmentConfig):
+        if not folders:
+            raise InputError("training scenes: expected at least one scene folder, got none")
+        self.folders = folders
+        self.classes = classes
+        self.augment = augment
+        self.read = _SceneCache(folders, config, load_mesh=False)
+
+    def __len__(self) -> int:
+        return len(self.folders)
+
+    def __getitem__(self, key: SampleKey) -> Sample:
+        rng = np.random.default_rng(key.seed)
+        scene = self.read(key.index)
+        if scene.instance is None or scene.semantic is None:
+            raise InputError(f"scene {self.folders[key.index]}: 2D training needs per-frame labels "
+                             "(label-filt/ and instance-filt/)")
+        view = int(rng.integers(0, scene.num_views))
+        frame = augment_views(scene.select_views([view]), self.augment, rng)
+        targets = instance_targets_2d(frame.instance[0], frame.semantic[0], self.classes)
+        return Sample(targets=targets, seed=key.seed, scene_id=scene.scene_id, rgb=frame.rgb[0])
+
+
+def collate(samples: list[Sample]) -> TrainBatch:
+    """Samples -> one TrainBatch (all 3D or all 2D)."""
+    from odinseg.model.batch import ImageBatch, SceneBatch
+
+    targets = [s.targets for s in samples]
+    seeds = [s.seed for s in samples]
+    ids = [s.scene_id for s in samples]
+    if all(s.scene is not None for s in samples):
+        return TrainBatch("3d", SceneBatch.from_scenes([s.scene for s in samples]), targets, seeds, ids)
+    if all(s.rgb is not None for s in samples):
+        return TrainBatch("2d", ImageBatch(torch.stack([s.rgb for s in samples])), targets, seeds, ids)
+    raise InputError("batch: expected all 3D or all 2D samples")

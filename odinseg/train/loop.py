@@ -1,0 +1,474 @@
+"""The training loop: data, forward/backward, optimisation, logging, checkpoints, validation.
+
+Run folder::
+
+    RUN/config.yaml           the fully resolved ExperimentConfig
+    RUN/metrics.jsonl         one JSON object per logged step / validation
+    RUN/curves.png            loss and validation curves (matplotlib)
+    RUN/tensorboard/          when the tensorboard package is installed
+    RUN/checkpoints/step_<N>/ see odinseg.train.checkpoint
+
+Reproducibility: every step reseeds python / numpy / torch from (seed, step, rank) and every
+sample draws from its own seed, so the state at a step boundary is the model, the optimiser,
+the step and the number of batches consumed. Resuming from a checkpoint therefore continues
+the exact same computation (bit-identical weights on CPU).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import random
+import time
+from collections.abc import Callable
+from contextlib import nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from odinseg.config import config_to_dict, save_config
+from odinseg.data.classes import ClassList
+from odinseg.errors import InputError
+from odinseg.train import checkpoint as ckpt
+from odinseg.train.criterion import SetCriterion
+from odinseg.train.data import (
+    ImageDataset,
+    SceneDataset,
+    TrainBatch,
+    class_list,
+    collate,
+    list_scenes,
+)
+from odinseg.train.distributed import (
+    DistributedContext,
+    GlobalBatchSampler,
+    all_reduce_sum,
+    barrier,
+    derive_seed,
+    init_distributed,
+    shutdown_distributed,
+    wrap_model,
+)
+from odinseg.train.experiment import ExperimentConfig, build_model_config, resolved
+from odinseg.train.optim import build_optimizer, set_learning_rate
+
+log = logging.getLogger("odinseg.train")
+
+# Seed-stream tags (derive_seed's first key after the run seed).
+_STEP_RNG, _MODALITY_RNG, _SAMPLER_3D, _SAMPLER_2D, _WORKER_RNG = 11, 12, 13, 14, 15
+
+ModelBuilder = Callable[[ExperimentConfig, ClassList], tuple[torch.nn.Module, Any]]
+
+
+def build_odin(config: ExperimentConfig, classes: ClassList) -> tuple[torch.nn.Module, Any]:
+    """The ODIN model of a run and its ODINConfig."""
+    from odinseg.model.odin import ODIN
+
+    model_config = build_model_config(config, len(classes))
+    return ODIN(model_config), model_config
+
+
+@dataclass
+class TrainResult:
+    """What a finished run reports."""
+
+    run_dir: Path
+    step: int
+    last_checkpoint: Path | None
+    metrics: dict[str, float]
+
+
+# ----------------------------------------------------------------------------- RNG state
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % (1 << 32))
+    torch.manual_seed(seed)
+
+
+def rng_state() -> tuple[dict[str, Any], dict[str, Any]]:
+    """(tensors, JSON) of the python, numpy and torch RNG states."""
+    version, internal, gauss = random.getstate()
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    tensors = {"torch": torch.get_rng_state(), "numpy_keys": torch.from_numpy(keys.astype(np.int64))}
+    if torch.cuda.is_available():
+        tensors["cuda"] = torch.cuda.get_rng_state_all()
+    state = {"python": [version, list(internal), gauss], "numpy": [kind, int(pos), int(has_gauss), float(cached)]}
+    return tensors, state
+
+
+def set_rng_state(tensors: dict[str, Any], state: dict[str, Any]) -> None:
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    kind, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((kind, tensors["numpy_keys"].numpy().astype(np.uint32), pos, has_gauss, cached))
+    torch.set_rng_state(tensors["torch"].cpu())
+    if "cuda" in tensors and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([t.cpu() for t in tensors["cuda"]])
+
+
+# ----------------------------------------------------------------------------- metrics
+
+
+class MetricsLog:
+    """RUN/metrics.jsonl (+ TensorBoard when installed); rank 0 only."""
+
+    def __init__(self, run_dir: Path, *, enabled: bool, tensorboard: bool):
+        self.path = run_dir / "metrics.jsonl"
+        self.enabled = enabled
+        self.writer = None
+        if enabled and tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:  # tensorboard is optional
+                SummaryWriter = None
+            if SummaryWriter is not None:
+                self.writer = SummaryWriter(str(run_dir / "tensorboard"))
+
+    def truncate_after(self, step: int) -> None:
+        """Drop records past ``step`` (written by a run that was killed before its next checkpoint)."""
+        if not self.enabled or not self.path.is_file():
+            return
+        kept = [line for line in self.path.read_text().splitlines()
+                if line.strip() and json.loads(line).get("step", 0) <= step]
+        self.path.write_text("".join(line + "\n" for line in kept))
+
+    def write(self, record: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        with open(self.path, "a", encoding="utf-8") as handle:
+            handle.write(json.dumps(record, allow_nan=True) + "\n")
+        if self.writer is not None:
+            for key, value in record.items():
+                if key != "step" and isinstance(value, (int, float)) and math.isfinite(value):
+                    self.writer.add_scalar(key, value, record["step"])
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def plot_curves(metrics_path: Path, out_path: Path) -> Path | None:
+    """PNG of the training loss (raw and smoothed) and the validation metrics per step."""
+    if not metrics_path.is_file():
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    train = [(r["step"], r["loss"]) for r in records if "loss" in r]
+    val_keys = ("val/mAP", "val/AP50", "val/AP25", "val/mIoU")
+    val = {key: [(r["step"], r[key]) for r in records if isinstance(r.get(key), (int, float))] for key in val_keys}
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    if train:
+        steps, losses = zip(*train)
+        axes[0].plot(steps, losses, alpha=0.35, label="loss")
+        window = max(1, len(losses) // 20)
+        smooth = np.convolve(losses, np.ones(window) / window, mode="valid")
+        axes[0].plot(steps[window - 1:], smooth, label=f"mean of {window}")
+        axes[0].set_yscale("log")
+    axes[0].set_xlabel("step")
+    axes[0].set_title("training loss")
+    axes[0].legend()
+    for key, points in val.items():
+        if points:
+            steps, values = zip(*points)
+            axes[1].plot(steps, values, marker="o", label=key.removeprefix("val/"))
+    axes[1].set_xlabel("step")
+    axes[1].set_title("validation")
+    axes[1].set_ylim(0, 1)
+    if any(val.values()):
+        axes[1].legend()
+    fig.tight_layout()
+    fig.savefig(out_path, dpi=100)
+    plt.close(fig)
+    return out_path
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+@torch.no_grad()
+def validate(model: torch.nn.Module, folders: list[Path], classes: ClassList, config: ExperimentConfig,
+             device: torch.device, autocast: Callable[[], Any] = nullcontext) -> dict[str, float]:
+    """3D instance and semantic metrics on validation scenes (all mesh vertices, no augmentation)."""
+    from odinseg.data.scannet import read_scannet_scene
+    from odinseg.evaluation import evaluate_instances, evaluate_semantic, get_benchmark
+    from odinseg.model.batch import SceneBatch
+    from odinseg.model.postprocess import instances_from_logits, semantic_from_logits
+
+    benchmark = get_benchmark("scannet200" if classes.name == "scannet200" else "scannet")
+    ignore = [i for i, label in enumerate(classes.ids) if label not in classes.instance_ids]
+    label_ids = torch.tensor(classes.ids, dtype=torch.int64)
+    preds, gts, sem_preds, sem_gts = {}, {}, {}, {}
+    was_training = model.training
+    model.eval()
+    for folder in folders:
+        scene = read_scannet_scene(folder, frame_stride=config.data.frame_stride,
+                                   image_size=config.data.image_size, inpaint_depth=config.data.inpaint_depth)
+        if config.data.val_max_frames is not None and scene.num_views > config.data.val_max_frames:
+            keep = np.linspace(0, scene.num_views - 1, config.data.val_max_frames).round().astype(np.int64)
+            scene = scene.select_views(torch.from_numpy(keep))
+        if scene.points is None or scene.instance_points is None or scene.semantic_points is None:
+            raise InputError(f"validation scene {folder}: needs a labelled mesh (ply, segments, aggregation)")
+        if not config.data.use_segments:
+            import dataclasses
+
+            scene = dataclasses.replace(scene, segments=None)
+        with autocast():
+            output = model(SceneBatch.from_scenes([scene]).to(device))
+        class_logits = output.class_logits[-1, 0].float()
+        mask_logits = output.mask_logits[0][-1].float()
+        point_to_token = output.point_to_token[0]
+        masks, model_classes, scores = instances_from_logits(class_logits, mask_logits, ignore_classes=ignore)
+        vertex_masks = masks[:, point_to_token].cpu().numpy()
+        ids = label_ids[model_classes.cpu()].tolist()
+        preds[scene.scene_id] = [(vertex_masks[k], ids[k], float(scores[k])) for k in range(len(ids))]
+        semantic = semantic_from_logits(class_logits, mask_logits)[point_to_token].cpu()
+        sem_preds[scene.scene_id] = label_ids[semantic].numpy()
+        instance = scene.instance_points.numpy()
+        semantic_gt = scene.semantic_points.numpy()
+        gts[scene.scene_id] = np.where(instance > 0, semantic_gt * 1000 + instance, 0)
+        sem_gts[scene.scene_id] = semantic_gt
+    model.train(was_training)
+    instance_result = evaluate_instances(preds, gts, benchmark)
+    semantic_result = evaluate_semantic(sem_preds, sem_gts, benchmark)
+
+    def number(value: Any) -> float:
+        return float("nan") if value is None else float(value)
+
+    return {"val/mAP": number(instance_result["all_ap"]), "val/AP50": number(instance_result["all_ap_50%"]),
+            "val/AP25": number(instance_result["all_ap_25%"]), "val/mIoU": number(semantic_result["miou"])}
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+def _worker_init(seed: int):
+    def init(worker_id: int) -> None:
+        # Samples draw from their own seeds; this only makes stray global draws reproducible.
+        seed_everything(derive_seed(seed, _WORKER_RNG, worker_id))
+
+    return init
+
+
+def _loader(dataset, sampler: GlobalBatchSampler, num_workers: int, seed: int):
+    from torch.utils.data import DataLoader
+
+    return iter(DataLoader(dataset, batch_sampler=sampler, collate_fn=collate, num_workers=num_workers,
+                           worker_init_fn=_worker_init(seed) if num_workers > 0 else None,
+                           persistent_workers=num_workers > 0, pin_memory=False))
+
+
+def _autocast_factory(amp: str, device: torch.device) -> Callable[[], Any]:
+    if device.type != "cuda" or amp == "off":
+        return nullcontext
+    dtype = torch.bfloat16 if amp == "bf16" else torch.float16
+    return lambda: torch.autocast(device_type="cuda", dtype=dtype)
+
+
+def _configure_torch(config: ExperimentConfig, context: DistributedContext) -> None:
+    if config.train.num_threads > 0:
+        torch.set_num_threads(config.train.num_threads)
+    if config.train.deterministic:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        if context.device.type == "cuda":
+            torch.backends.cudnn.benchmark = False
+            torch.backends.cudnn.deterministic = True
+
+
+def train(config: ExperimentConfig, run_dir: str | Path, *, resume: bool = False,
+          build_model: ModelBuilder = build_odin, show_progress: bool = True) -> TrainResult:
+    """Train (or resume) a run into ``run_dir``; see the module docstring."""
+    run_dir = Path(run_dir)
+    context = init_distributed(config.train.device)
+    try:
+        return _train(config, run_dir, context, resume=resume, build_model=build_model,
+                      show_progress=show_progress)
+    finally:
+        shutdown_distributed()
+
+
+def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext, *, resume: bool,
+           build_model: ModelBuilder, show_progress: bool) -> TrainResult:
+    cfg = config
+    loop = cfg.train
+    if loop.max_steps < 0 or loop.grad_accum < 1:
+        raise InputError(f"train.max_steps / train.grad_accum: expected >= 0 / >= 1, "
+                         f"got {loop.max_steps} / {loop.grad_accum}")
+    if not 0.0 <= cfg.data.prob_3d <= 1.0:
+        raise InputError(f"config key 'data.prob_3d': expected a probability in [0, 1], got {cfg.data.prob_3d}")
+    if not cfg.data.root:
+        raise InputError("data root: not set (pass --data DIR or data.root=DIR)")
+    _configure_torch(cfg, context)
+    device = context.device
+    classes = class_list(cfg.data.classes)
+
+    existing = ckpt.latest_checkpoint(run_dir)
+    if existing is not None and not resume:
+        raise InputError(f"run folder {run_dir}: already has checkpoints ({existing.name}); "
+                         "pass --resume to continue it or choose a new --out")
+    seed_everything(derive_seed(loop.seed, context.rank))
+    model, model_config = build_model(cfg, classes)
+    cfg = resolved(cfg, model_config) if dataclass_like(model_config) else cfg
+    model.to(device)
+    optimizer = build_optimizer(model, cfg.optim)
+    scaler = torch.amp.GradScaler("cuda", enabled=device.type == "cuda" and loop.amp == "fp16")
+    autocast = _autocast_factory(loop.amp, device)
+
+    step, consumed = 0, {"3d": 0, "2d": 0}
+    checkpoint = ckpt.latest_checkpoint(run_dir) if resume else None
+    if checkpoint is not None:
+        loaded = ckpt.load_checkpoint(checkpoint)
+        ckpt.check_model_state(checkpoint, loaded.model_state, model)
+        model.load_state_dict(loaded.model_state)
+        try:
+            optimizer.load_state_dict(loaded.tensors["optimizer"])
+        except (ValueError, KeyError) as error:
+            raise InputError(f"checkpoint {checkpoint}: optimizer state does not fit this model ({error})") from None
+        if loaded.state.get("scaler"):
+            scaler.load_state_dict(loaded.state["scaler"])
+        if context.world_size == loaded.state.get("world_size", 1):
+            set_rng_state(loaded.tensors["rng"], loaded.state["rng"])
+        step = loaded.step
+        consumed = dict(loaded.state["consumed"])
+    if context.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        ckpt.remove_partial(run_dir)
+        save_config(cfg, run_dir / "config.yaml")
+    metrics = MetricsLog(run_dir, enabled=context.is_main, tensorboard=loop.tensorboard)
+    if checkpoint is not None:
+        metrics.truncate_after(step)
+        log.info("resumed from %s at step %d", checkpoint, step)
+
+    net = wrap_model(model, context)
+    criterion = SetCriterion(cfg.loss, len(classes), all_reduce=all_reduce_sum if context.distributed else None,
+                             world_size=context.world_size)
+
+    loaders: dict[str, Any] = {}
+    if cfg.data.prob_3d > 0:
+        dataset = SceneDataset(list_scenes(cfg.data.root, cfg.data.train_split), classes, cfg.data, cfg.augment)
+        sampler = GlobalBatchSampler(len(dataset), cfg.data.batch_size, seed=derive_seed(loop.seed, _SAMPLER_3D),
+                                     rank=context.rank, world_size=context.world_size, start=consumed["3d"],
+                                     camera_drop=(cfg.data.camera_drop_prob, cfg.data.num_frames))
+        loaders["3d"] = _loader(dataset, sampler, cfg.data.num_workers, loop.seed)
+    if cfg.data.prob_3d < 1:
+        dataset = ImageDataset(list_scenes(cfg.data.root, cfg.data.train_split), classes, cfg.data, cfg.augment)
+        sampler = GlobalBatchSampler(len(dataset), cfg.data.batch_size_2d, seed=derive_seed(loop.seed, _SAMPLER_2D),
+                                     rank=context.rank, world_size=context.world_size, start=consumed["2d"])
+        loaders["2d"] = _loader(dataset, sampler, cfg.data.num_workers, loop.seed)
+    val_folders = _validation_folders(cfg) if loop.validate else []
+
+    def save(at_step: int) -> Path | None:
+        path = None
+        if context.is_main:
+            tensors, state = rng_state()
+            state_json = {"step": at_step, "consumed": consumed, "world_size": context.world_size,
+                          "scaler": scaler.state_dict() if scaler.is_enabled() else None,
+                          "rng": state, "config": config_to_dict(cfg)}
+            path = ckpt.save_checkpoint(run_dir, at_step, model_state=model.state_dict(),
+                                        model_config=config_to_dict(model_config), classes=classes.to_json(),
+                                        tensors={"optimizer": optimizer.state_dict(), "rng": tensors},
+                                        state=state_json, keep_last=loop.keep_checkpoints)
+        barrier()
+        return path
+
+    def run_validation(at_step: int) -> dict[str, float]:
+        results: dict[str, float] = {}
+        if context.is_main and val_folders:
+            started = time.perf_counter()
+            results = validate(model, val_folders, classes, cfg, device, autocast)
+            metrics.write({"step": at_step, **results, "val_seconds": time.perf_counter() - started})
+            log.info("step %d validation: %s", at_step,
+                     ", ".join(f"{k.removeprefix('val/')} {v:.3f}" for k, v in results.items()))
+        barrier()
+        return results
+
+    from tqdm import tqdm
+
+    progress = tqdm(total=loop.max_steps, initial=step, desc="train", unit="step", dynamic_ncols=True,
+                    disable=not (context.is_main and show_progress))
+    model.train()
+    last_checkpoint = checkpoint
+    last_val: dict[str, float] = {}
+    window_start, window_samples = time.perf_counter(), 0
+    while step < loop.max_steps:
+        # Everything random in this step derives from (seed, step, rank).
+        seed_everything(derive_seed(loop.seed, _STEP_RNG, step, context.rank))
+        modality_rng = np.random.default_rng(derive_seed(loop.seed, _MODALITY_RNG, step))
+        mode = "3d" if "2d" not in loaders or ("3d" in loaders and modality_rng.random() < cfg.data.prob_3d) else "2d"
+        lr = set_learning_rate(optimizer, step, cfg.optim)
+        terms: dict[str, float] = {}
+        for micro in range(loop.grad_accum):
+            batch: TrainBatch = next(loaders[mode])
+            consumed[mode] += 1
+            batch = batch.to(device)
+            sync = micro == loop.grad_accum - 1 or not context.distributed
+            with (nullcontext() if sync else net.no_sync()), autocast():
+                output = net(batch.inputs)
+                losses = criterion(output, batch.targets, batch.seeds)
+            scaler.scale(losses.loss / loop.grad_accum).backward()
+            window_samples += len(batch.seeds) * context.world_size
+            for key, value in losses.terms.items():
+                terms[key] = terms.get(key, 0.0) + value / loop.grad_accum
+        if not math.isfinite(terms["loss"]):
+            raise RuntimeError(f"step {step}: loss is {terms['loss']} (training diverged; lower optim.lr "
+                               "or resume from an earlier checkpoint)")
+        scaler.unscale_(optimizer)
+        params = [p for group in optimizer.param_groups for p in group["params"]]
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip_norm if cfg.optim.grad_clip_norm > 0
+                                                   else float("inf"))
+        scaler.step(optimizer)
+        scaler.update()
+        optimizer.zero_grad(set_to_none=True)
+        step += 1
+        progress.update(1)
+
+        if step % loop.log_every == 0 or step == loop.max_steps:
+            elapsed = max(time.perf_counter() - window_start, 1e-9)
+            record = {"step": step, "mode": mode, "lr": lr, "grad_norm": float(grad_norm), **terms,
+                      "samples_per_s": window_samples / elapsed}
+            if device.type == "cuda":
+                record["max_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
+            metrics.write(record)
+            progress.set_postfix(loss=f"{terms['loss']:.3f}", rate=f"{window_samples / elapsed:.2f}/s")
+            window_start, window_samples = time.perf_counter(), 0
+        if loop.checkpoint_every > 0 and step % loop.checkpoint_every == 0 and step < loop.max_steps:
+            last_checkpoint = save(step) or last_checkpoint
+        if loop.val_every > 0 and step % loop.val_every == 0 and step < loop.max_steps:
+            last_val = run_validation(step)
+    progress.close()
+    if checkpoint is None or step > checkpoint_step(checkpoint):
+        last_checkpoint = save(step) or last_checkpoint
+    if val_folders:
+        last_val = run_validation(step)
+    if context.is_main:
+        plot_curves(metrics.path, run_dir / "curves.png")
+    metrics.close()
+    return TrainResult(run_dir=run_dir, step=step, last_checkpoint=last_checkpoint, metrics=last_val)
+
+
+def checkpoint_step(path: Path) -> int:
+    return int(path.name.removeprefix("step_"))
+
+
+def dataclass_like(value: Any) -> bool:
+    import dataclasses
+
+    return dataclasses.is_dataclass(value) and not isinstance(value, type)
+
+
+def _validation_folders(config: ExperimentConfig) -> list[Path]:
+    root = Path(config.data.root)
+    split = config.data.val_split
+    if not split or not ((root / f"{split}.txt").is_file() or (root / split).is_dir()):
+        return []
+    folders = list_scenes(root, split)
+    return folders[: config.data.val_max_scenes] if config.data.val_max_scenes else folders
