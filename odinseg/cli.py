@@ -17,6 +17,7 @@ from odinseg import __version__
 # subcommand -> module implementing it
 COMMANDS: dict[str, str] = {
     "eval": "odinseg.evaluation.cli",
+    "train": "odinseg.train.cli",
 }
 
 
