@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
             from odinseg.evaluation.instance import InstanceEvaluator
 
             evaluator = InstanceEvaluator(benchmark)
-            for scene_id, _, gt_path in tqdm(pairs, desc="scenes", unit="scene"):
+            for scene_id, _, gt_path in tqdm(pairs, desc="scenes", unit="scene", disable=None):
                 gt = _read_gt(gt_path)
                 masks, label_ids, scores = read_instance_prediction_arrays(
                     args.pred, scene_id, len(gt), benchmark=benchmark,
@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
             from odinseg.evaluation.semantic import SemanticEvaluator
 
             evaluator = SemanticEvaluator(benchmark)
-            for scene_id, pred_path, gt_path in tqdm(pairs, desc="scenes", unit="scene"):
+            for scene_id, pred_path, gt_path in tqdm(pairs, desc="scenes", unit="scene", disable=None):
                 gt = _read_gt(gt_path)
                 pred = read_int_file(pred_path, num_lines=len(gt), expected=f"one per vertex, as in {gt_path}")
                 evaluator.add(scene_id, gt, pred)

@@ -10,7 +10,7 @@ script's trapezoid rule.
 
 The work splits in two: per scene, the threshold-independent statistics (vertex counts and
 the intersections of every prediction with every GT instance of its class; the only part
-that touches vertices, vectorised as one matrix product), then the matching and AP on those
+that touches vertices, vectorised as one bincount), then the matching and AP on those
 small tables. Scenes are added one at a time, so any number of them streams through.
 """
 
@@ -81,7 +81,8 @@ def _lookup(table: np.ndarray, ids: np.ndarray) -> np.ndarray:
 
 def _gt_instances(gt: np.ndarray, table: np.ndarray):
     """GT instances of evaluated classes and the instance index of every vertex (G = void)."""
-    values, inverse, sizes = np.unique(gt, return_inverse=True, return_counts=True)
+    values, sizes = np.unique(gt, return_counts=True)
+    inverse = np.searchsorted(values, gt)  # [M] (faster than unique's return_inverse)
     classes = _lookup(table, values // LABEL_DIVISOR)
     is_instance = classes >= 0  # value 0 (and any class-0 value) is void: class ids are > 0
     index_of_value = np.where(is_instance, np.cumsum(is_instance) - 1, int(is_instance.sum()))
@@ -91,17 +92,12 @@ def _gt_instances(gt: np.ndarray, table: np.ndarray):
 def _intersections_fast(masks: np.ndarray, vertex_instance: np.ndarray, num_gt: int) -> np.ndarray:
     """``[P, G+1]`` vertex counts of every mask on every GT instance (last column: void).
 
-    One matrix product with the one-hot vertex->instance matrix. Counts are integers below
-    2**24 for float32 (exact), else float64 is used.
+    Per prediction one ``bincount`` of the instance indices of its vertices: work in the
+    mask sizes, exact integers (no float matrix product, no BLAS threads).
     """
-    num_points = vertex_instance.shape[0]
-    dtype = np.float32 if num_points < 2**24 else np.float64
-    one_hot = np.zeros((num_points, num_gt + 1), dtype=dtype)  # [M, G+1]
-    one_hot[np.arange(num_points), vertex_instance] = 1
     out = np.empty((masks.shape[0], num_gt + 1), dtype=np.int64)
-    for start in range(0, masks.shape[0], 32):  # chunks bound the float copy of the masks
-        chunk = masks[start:start + 32].astype(dtype)  # [<=32, M]
-        out[start:start + 32] = np.rint(chunk @ one_hot).astype(np.int64)
+    for p, mask in enumerate(masks):
+        out[p] = np.bincount(vertex_instance[mask], minlength=num_gt + 1)
     return out
 
 
@@ -154,7 +150,10 @@ def scene_statistics(gt, masks, label_ids, scores, benchmark: Benchmark, *, back
     num_gt = len(gt_ids)
     classes = table[label_ids]  # label ids are in the label space, so inside the table
     evaluated = np.flatnonzero(classes >= 0)  # wall/floor-like predictions are skipped
-    masks = masks[evaluated] != 0
+    if len(evaluated) < len(masks):
+        masks = masks[evaluated]
+    if masks.dtype != np.bool_:
+        masks = masks != 0
     counts = (_intersections_fast if backend == "fast" else _intersections_reference)(
         masks, vertex_instance, num_gt)  # [P, G+1]
     sizes = counts.sum(axis=1)
@@ -187,31 +186,27 @@ def _greedy_vectorised(cand_gt: np.ndarray, cand_pred: np.ndarray, scores: np.nd
 
 def _greedy_sequential(cand_gt: np.ndarray, cand_pred: np.ndarray, scores: np.ndarray):
     """The script's loop: GT in ascending order take their first unused candidate; further
-    candidates of a taken GT are false positives at min(running max, score) and stay unused."""
-    used: set[int] = set()
+    candidates of a taken GT are false positives at min(running max, score) and stay unused
+    (so a later GT may still take them)."""
+    used = np.zeros(len(scores), dtype=bool)
     tp_gt, tp_score, fp_gt, fp_score = [], [], [], []
-    best: float | None = None
-    for i, (g, p) in enumerate(zip(cand_gt.tolist(), cand_pred.tolist())):
-        if i == 0 or g != cand_gt[i - 1]:
-            if best is not None:
-                tp_gt.append(cand_gt[i - 1])
-                tp_score.append(best)
-            best = None
-        if p in used:
-            continue
-        score = float(scores[p])
-        if best is None:
-            best = score
-            used.add(p)
-        else:
-            fp_gt.append(g)
-            fp_score.append(min(best, score))
-            best = max(best, score)
-    if best is not None:
-        tp_gt.append(cand_gt[-1])
-        tp_score.append(best)
-    as_int = lambda x: np.asarray(x, dtype=np.int64)  # noqa: E731
-    return as_int(tp_gt), np.asarray(tp_score, float), as_int(fp_gt), np.asarray(fp_score, float)
+    starts = np.flatnonzero(np.r_[True, cand_gt[1:] != cand_gt[:-1]]) if len(cand_gt) else []
+    for start, end in zip(starts, [*starts[1:], len(cand_gt)]):
+        gt, best = int(cand_gt[start]), None
+        for p in cand_pred[start:end]:
+            if used[p]:
+                continue
+            if best is None:
+                best, used[p] = float(scores[p]), True
+            else:
+                fp_gt.append(gt)
+                fp_score.append(min(best, float(scores[p])))
+                best = max(best, float(scores[p]))
+        if best is not None:
+            tp_gt.append(gt)
+            tp_score.append(best)
+    return (np.array(tp_gt, dtype=np.int64), np.array(tp_score, dtype=np.float64),
+            np.array(fp_gt, dtype=np.int64), np.array(fp_score, dtype=np.float64))
 
 
 def match_scene(stats: SceneStatistics, overlap: float):
@@ -268,7 +263,7 @@ def average_precision(is_true: np.ndarray, scores: np.ndarray, hard_false_negati
 class InstanceEvaluator:
     """Accumulates scenes; ``result()`` gives the script's numbers.
 
-    ``backend`` picks the per-scene intersection counting: ``"fast"`` (one matrix product) or
+    ``backend`` picks the per-scene intersection counting: ``"fast"`` (one bincount) or
     ``"reference"`` (loops over predictions and GT instances).
     """
 

@@ -35,7 +35,7 @@ def _instance_splits(result: dict) -> list[str]:
 def format_instance_table(result: dict) -> str:
     """The instance script's table: per class AP, AP_50%, AP_25%, then the averages."""
     width = max([15] + [len(name) + 1 for name in result["classes"]])
-    line_len = width + 1 + 3 * 15
+    line_len = width + 49  # the script: 64 with its 15-wide name column
     head = f"{'what':<{width}}:{'AP':>15}{'AP_50%':>15}{'AP_25%':>15}"
     lines = ["", "#" * line_len, head, "#" * line_len]
     for name, values in result["classes"].items():
