@@ -221,6 +221,9 @@ class SwinTransformer(nn.Module):
     """``forward(x [B,3,H,W], stage_hook=None) -> {"res2": [B,C,H/4,W/4], ..., "res5":
     [B,8C,H/32,W/32]}`` (each after its output norm ``norm{i}``)."""
 
+    # the output norms exist only in the segmentation Swin: ImageNet checkpoints lack them
+    segmentation_only_prefixes = ("norm0.", "norm1.", "norm2.", "norm3.")
+
     def __init__(
         self, *, embed_dim: int = 128, depths: tuple[int, ...] = (2, 2, 18, 2),
         num_heads: tuple[int, ...] = (4, 8, 16, 32), window: int = 12,
