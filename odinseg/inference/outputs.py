@@ -17,6 +17,7 @@ PLY files are binary little-endian with one vertex element, as MeshLab and Cloud
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -119,19 +120,18 @@ def write_json(path: str | Path, data: dict) -> Path:
 
 def write_submission(result: SceneInstances, folder: str | Path) -> dict[str, Path]:
     """ScanNet benchmark files for this scene: ``folder/instance/<scene>.txt`` (+ pred_mask/)
-    and ``folder/semantic/<scene>.txt`` (one label id per target point)."""
-    from odinseg.evaluation import write_instance_predictions
+    and ``folder/semantic/<scene>.txt`` (one label id per target point); whitespace and
+    slashes in the scene id become ``_``."""
+    from odinseg.evaluation import write_instance_predictions, write_semantic_predictions
 
-    if not result.scene_id:
+    scene_id = re.sub(r"[\s/\\]+", "_", result.scene_id)
+    if not scene_id:
         raise ValueError("a ScanNet submission needs a scene id (SceneInstances.scene_id is empty)")
     folder = Path(folder)
-    (folder / "instance").mkdir(parents=True, exist_ok=True)
-    (folder / "semantic").mkdir(parents=True, exist_ok=True)
-    write_instance_predictions(folder / "instance", result.scene_id, _numpy(result.masks),
-                               _numpy(result.label_ids), _numpy(result.scores))
-    semantic_path = folder / "semantic" / f"{result.scene_id}.txt"
-    np.savetxt(semantic_path, _numpy(result.semantic).astype(np.int64), fmt="%d")
-    return {"instance": folder / "instance" / f"{result.scene_id}.txt", "semantic": semantic_path}
+    instance_path = write_instance_predictions(folder / "instance", scene_id, _numpy(result.masks),
+                                               _numpy(result.label_ids), _numpy(result.scores))
+    semantic_path = write_semantic_predictions(folder / "semantic", scene_id, _numpy(result.semantic))
+    return {"instance": instance_path, "semantic": semantic_path}
 
 
 def write_scene_outputs(result: SceneInstances, rgb, out_dir: str | Path, *, min_score: float = 0.5,

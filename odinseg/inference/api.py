@@ -1,0 +1,378 @@
+"""Segment your own data from Python.
+
+    import odinseg
+    segmenter = odinseg.load_model()               # the shipped model (or a checkpoint folder)
+    result = segmenter.segment_scene(scene)        # odinseg.data.Scene -> SceneInstances
+    image = segmenter.segment_image(rgb)           # [H,W,3] / [3,H,W] uint8 -> ImageInstances
+
+Targets: the scene's points (mesh vertices) when it has them, else the 2 cm voxels of its
+sensor point cloud (:mod:`odinseg.inference.targets`); superpoints from
+``odinseg.geometry.segment_points`` when the scene carries no segments. Long sequences run in
+passes of at most ``views_per_pass`` views (views interleaved, so every pass covers the whole
+trajectory), merged on the shared target points: memory stays flat as views grow.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from odinseg.data.classes import ClassList, scannet20
+from odinseg.data.scene import Scene, resize_image, resize_intrinsics
+from odinseg.errors import InputError
+from odinseg.inference.results import ImageInstances, SceneInstances
+from odinseg.inference.targets import (
+    PIXEL_MATCH_DISTANCE,
+    VOXEL_SIZE,
+    estimate_normals,
+    pixel_to_point,
+    sensor_cloud,
+)
+
+log = logging.getLogger(__name__)
+
+SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "resources" / "odin_tiny_synthetic"
+CHECKPOINT_FILES = ("model.safetensors", "config.yaml", "classes.json")
+# Optional file of a checkpoint folder: SegmenterConfig defaults that suit that model.
+INFERENCE_FILE = "inference.yaml"
+PRESETS = ("odin_tiny", "odin_r50", "odin_swin_b")
+
+
+@dataclass
+class SegmenterConfig:
+    """Inference options.
+
+    views_per_pass: most views the model sees at once (longer scenes run in interleaved
+    passes, merged); short_edge: views (and images) larger than this are downscaled so their
+    shorter edge has this many pixels before the model (240 = the paper's ScanNet test size;
+    None = native size; outputs stay at the input resolution); score_threshold: drop instances scoring below (0 = keep all, as
+    the benchmark protocol wants); topk: instances per pass (None = the number of queries);
+    superpoints: compute segments for target points that have none; merge_iou: passes'
+    instances of one class whose masks overlap more than this are one instance.
+    """
+
+    views_per_pass: int = 30
+    short_edge: int | None = 240
+    score_threshold: float = 0.0
+    topk: int | None = None
+    superpoints: bool = True
+    voxel_size: float = VOXEL_SIZE
+    pixel_match_distance: float = PIXEL_MATCH_DISTANCE
+    merge_iou: float = 0.5
+
+
+def _resized_hw(height: int, width: int, short_edge: int | None) -> tuple[int, int]:
+    if short_edge is None or min(height, width) <= short_edge:
+        return height, width
+    scale = short_edge / min(height, width)
+    return max(1, round(height * scale)), max(1, round(width * scale))
+
+
+def _image_tensor(rgb) -> torch.Tensor:
+    """[H,W,3] or [3,H,W] uint8 (numpy or torch) -> [3,H,W] uint8 tensor."""
+    if isinstance(rgb, np.ndarray):
+        rgb = torch.from_numpy(np.ascontiguousarray(rgb))
+    if not isinstance(rgb, torch.Tensor):
+        raise InputError(f"rgb: expected a uint8 image array, got {type(rgb).__name__}")
+    if rgb.dtype != torch.uint8:
+        raise InputError(f"rgb: expected dtype uint8 (0-255), got {rgb.dtype}")
+    if rgb.dim() == 3 and rgb.shape[-1] == 3 and rgb.shape[0] != 3:
+        rgb = rgb.permute(2, 0, 1)
+    if rgb.dim() != 3 or rgb.shape[0] != 3 or 0 in rgb.shape:
+        raise InputError(f"rgb: expected an image [H,W,3] or [3,H,W], got shape {list(rgb.shape)}")
+    return rgb.contiguous()
+
+
+def _merge_passes(passes: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]], merge_iou: float
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Merge the instances of several passes over the same target points.
+
+    passes: per pass (masks [K,M] bool, classes [K], scores [K]). Greedy in descending score:
+    an instance joins the first kept instance of its class whose mask (seed mask) overlaps it
+    by IoU > merge_iou, unless that group already holds a member of the same pass. A group's
+    mask is the majority vote of its members, its score the sum of their scores divided by
+    the number of passes (an object found in every pass keeps its score).
+    """
+    masks = torch.cat([p[0] for p in passes])
+    classes = torch.cat([p[1] for p in passes])
+    scores = torch.cat([p[2] for p in passes])
+    source = torch.cat([torch.full((p[0].shape[0],), i) for i, p in enumerate(passes)])
+    order = torch.argsort(-scores, stable=True).tolist()
+    sizes = masks.sum(1).to(torch.float64)
+    seeds: list[int] = []
+    members: list[list[int]] = []
+    for i in order:
+        best = None
+        for g, seed in enumerate(seeds):
+            if int(classes[seed]) != int(classes[i]) or any(int(source[m]) == int(source[i]) for m in members[g]):
+                continue
+            inter = float((masks[seed] & masks[i]).sum())
+            union = float(sizes[seed] + sizes[i]) - inter
+            if union > 0 and inter / union > merge_iou:
+                best = g
+                break
+        if best is None:
+            seeds.append(i)
+            members.append([i])
+        else:
+            members[best].append(i)
+    out_masks = torch.stack([masks[m].sum(0) * 2 > len(m) for m in members]) if members else masks[:0]
+    out_scores = torch.tensor([float(scores[m].sum()) / len(passes) for m in members], dtype=torch.float32)
+    out_classes = torch.tensor([int(classes[m[0]]) for m in members], dtype=torch.int64)
+    return out_masks, out_classes, out_scores
+
+
+class Segmenter:
+    """An ODIN model with its label space, ready to segment scenes and images.
+
+    model: an ``odinseg.model.odin.ODIN``; classes: the ClassList of its outputs (model class
+    i = ``classes.ids[i]``); device: where the model runs.
+    """
+
+    def __init__(self, model: torch.nn.Module, classes: ClassList, *, config: SegmenterConfig | None = None,
+                 device: str | torch.device = "cpu") -> None:
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.classes = classes
+        self.config = config or SegmenterConfig()
+        if self.config.views_per_pass < 1:
+            raise InputError(f"views_per_pass: expected >= 1, got {self.config.views_per_pass}")
+        # wall/floor (any class not evaluated as instances) never become instances
+        self.ignore_classes = tuple(i for i, label in enumerate(classes.ids)
+                                    if label not in classes.instance_ids)
+
+    # ------------------------------------------------------------------ shared
+
+    def _check_outputs(self, class_logits: torch.Tensor) -> None:
+        if class_logits.shape[-1] != len(self.classes) + 1:
+            raise InputError(f"classes: the model predicts {class_logits.shape[-1] - 1} classes but the "
+                             f"class list {self.classes.name!r} has {len(self.classes)}")
+
+    def _instances(self, class_logits: torch.Tensor, mask_logits: torch.Tensor):
+        from odinseg.model.postprocess import instances_from_logits
+
+        return instances_from_logits(class_logits, mask_logits, topk=self.config.topk,
+                                     ignore_classes=self.ignore_classes)
+
+    def _label_ids(self, model_classes: torch.Tensor) -> torch.Tensor:
+        return torch.tensor(self.classes.ids, dtype=torch.int64)[model_classes.cpu()]
+
+    # ------------------------------------------------------------------ 2D
+
+    @torch.inference_mode()
+    def segment_image(self, rgb) -> ImageInstances:
+        """2D instances of one image. rgb: [H,W,3] or [3,H,W] uint8 (numpy or torch)."""
+        from odinseg.model.batch import ImageBatch
+        from odinseg.model.postprocess import semantic_from_logits
+
+        image = _image_tensor(rgb)
+        height, width = image.shape[1:]
+        model_hw = _resized_hw(height, width, self.config.short_edge)
+        model_image = image
+        if model_hw != (height, width):
+            resized = resize_image(image.permute(1, 2, 0).numpy(), model_hw, nearest=False)
+            model_image = torch.from_numpy(np.ascontiguousarray(resized)).permute(2, 0, 1)
+        out = self.model(ImageBatch(model_image[None].to(self.device)))
+        class_logits = out.class_logits[-1, 0].float().cpu()  # [Q,C+1]
+        self._check_outputs(class_logits)
+        logits = out.mask_logits[-1, 0].float()[None]  # [1,Q,h,w] at stride 4 of the padded input
+        padded = tuple(int(s) for s in out.padded_hw)
+        logits = torch.nn.functional.interpolate(logits, size=padded, mode="bilinear", align_corners=False)
+        logits = logits[..., :model_hw[0], :model_hw[1]]
+        if model_hw != (height, width):
+            logits = torch.nn.functional.interpolate(logits, size=(height, width), mode="bilinear",
+                                                     align_corners=False)
+        logits = logits[0].cpu().flatten(1)  # [Q,H*W]
+        masks, classes, scores = self._instances(class_logits, logits)
+        semantic = semantic_from_logits(class_logits, logits)
+        result = ImageInstances(masks=masks.reshape(-1, height, width), label_ids=self._label_ids(classes),
+                                scores=scores.float(), semantic=self._label_ids(semantic).reshape(height, width),
+                                classes=self.classes, rgb=image)
+        return result.filter(self.config.score_threshold) if self.config.score_threshold > 0 else result
+
+    # ------------------------------------------------------------------ 3D
+
+    def prepare_targets(self, scene: Scene) -> Scene:
+        """The scene with target points (the sensor cloud when it has none), colours, normals
+        and segments filled in; views unchanged."""
+        fields = {}
+        if scene.points is None:
+            points, colors, normals = sensor_cloud(scene.depth, scene.intrinsics, scene.cam_to_world,
+                                                   scene.rgb, voxel_size=self.config.voxel_size)
+            fields = {"points": points, "colors": colors, "normals": normals}
+        elif scene.normals is None and self.config.superpoints and scene.segments is None:
+            fields["normals"] = estimate_normals(scene.points)
+        if scene.segments is None and self.config.superpoints:
+            from odinseg.geometry import segment_points
+
+            points = fields.get("points", scene.points)
+            fields["segments"] = segment_points(points, fields.get("normals", scene.normals),
+                                                fields.get("colors", scene.colors))
+        return dataclasses.replace(scene, **fields) if fields else scene
+
+    def _model_views(self, scene: Scene) -> Scene:
+        """The views resized for the model (short_edge), target points unchanged."""
+        hw = _resized_hw(scene.height, scene.width, self.config.short_edge)
+        if hw == (scene.height, scene.width):
+            return scene
+        rgb = np.stack([resize_image(im, hw, nearest=False) for im in scene.rgb.permute(0, 2, 3, 1).cpu().numpy()])
+        depth = np.stack([resize_image(d, hw, nearest=True) for d in scene.depth.cpu().numpy()])
+        K = resize_intrinsics(scene.intrinsics, (scene.height, scene.width), hw)
+        return dataclasses.replace(scene, rgb=torch.from_numpy(rgb).permute(0, 3, 1, 2).contiguous(),
+                                   depth=torch.from_numpy(depth), intrinsics=torch.from_numpy(K).float(),
+                                   semantic=None, instance=None)
+
+    @torch.inference_mode()
+    def _run_pass(self, scene: Scene):
+        """One model pass: (masks [K,M] bool, model classes [K], scores [K], semantic class
+        scores [C,M])."""
+        from odinseg.model.batch import SceneBatch
+
+        batch = SceneBatch.from_scenes([scene]).to(self.device)
+        out = self.model(batch)
+        class_logits = out.class_logits[-1, 0].float().cpu()  # [Q,C+1]
+        self._check_outputs(class_logits)
+        token_logits = out.mask_logits[0][-1].float().cpu()  # [Q,T]
+        point_to_token = out.point_to_token[0].cpu()  # [M]
+        masks, classes, scores = self._instances(class_logits, token_logits)
+        probs = class_logits.softmax(-1)[:, :-1]  # [Q,C]
+        semantic_scores = torch.einsum("qc,qt->ct", probs, token_logits.sigmoid())  # [C,T]
+        return masks[:, point_to_token], classes, scores.float(), semantic_scores[:, point_to_token]
+
+    def segment_scene(self, scene: Scene, *, progress: bool = False) -> SceneInstances:
+        """3D instances of a posed RGB-D scene on its target points (world coordinates).
+
+        Targets: ``scene.points`` (mesh vertices) or the 2 cm sensor cloud. Returns instances
+        sorted by score with per-point semantic labels and the per-frame pixel -> point map
+        (``SceneInstances.frame_masks(v)`` gives view v's 2D masks).
+        """
+        from tqdm import tqdm
+
+        if not isinstance(scene, Scene):
+            raise InputError(f"scene: expected an odinseg.data.Scene, got {type(scene).__name__}")
+        targets = self.prepare_targets(scene)
+        model_scene = self._model_views(targets)
+        num_views = scene.num_views
+        num_passes = -(-num_views // self.config.views_per_pass)
+        results = []
+        semantic_scores = None
+        for p in tqdm(range(num_passes), desc="segmenting", unit="pass", disable=not progress or num_passes == 1):
+            views = model_scene.select_views(list(range(p, num_views, num_passes)))
+            masks, classes, scores, sem = self._run_pass(views)
+            results.append((masks, classes, scores))
+            semantic_scores = sem if semantic_scores is None else semantic_scores + sem
+        if num_passes == 1:
+            masks, classes, scores = results[0]
+        else:
+            log.info("merging %d passes of %d views", num_passes, self.config.views_per_pass)
+            masks, classes, scores = _merge_passes(results, self.config.merge_iou)
+        order = torch.argsort(-scores, stable=True)
+        masks, classes, scores = masks[order], classes[order], scores[order]
+        keep = scores >= self.config.score_threshold
+        pixel_points = pixel_to_point(scene.depth, scene.intrinsics, scene.cam_to_world, targets.points,
+                                      max_distance=self.config.pixel_match_distance)
+        return SceneInstances(points=targets.points, masks=masks[keep], label_ids=self._label_ids(classes[keep]),
+                              scores=scores[keep], semantic=self._label_ids(semantic_scores.argmax(0)),
+                              classes=self.classes, colors=targets.colors, pixel_points=pixel_points,
+                              frame_ids=scene.frame_ids or list(range(num_views)), scene_id=scene.scene_id)
+
+
+# ---------------------------------------------------------------------- checkpoints
+
+
+def _read_classes(path: Path) -> ClassList:
+    try:
+        return ClassList.from_json(json.loads(path.read_text(encoding="utf-8")))
+    except FileNotFoundError:
+        raise InputError(f"{path}: not found (a checkpoint folder needs {', '.join(CHECKPOINT_FILES)})") from None
+    except (ValueError, KeyError, TypeError) as error:
+        raise InputError(f"{path}: not a valid class list ({error})") from None
+
+
+def _read_weights(path: Path) -> dict[str, torch.Tensor]:
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    if not path.is_file():
+        raise InputError(f"{path}: not found (a checkpoint folder needs {', '.join(CHECKPOINT_FILES)})")
+    try:
+        state = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as error:
+        raise InputError(f"{path}: unreadable safetensors file ({error})") from None
+    # the shipped model stores fp16/bf16: upcast to float32 for inference
+    return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+
+
+def build_model(folder_or_preset: str | Path | None = None):
+    """(model, classes, folder) from a checkpoint folder, a preset name (random weights;
+    folder None) or, with None, the shipped model."""
+    from odinseg.config import load_config
+    from odinseg.model import presets
+    from odinseg.model.odin import ODIN, ODINConfig
+
+    if folder_or_preset is None:
+        folder_or_preset = SHIPPED_MODEL
+        if not (SHIPPED_MODEL / CHECKPOINT_FILES[0]).is_file():
+            raise InputError(f"{SHIPPED_MODEL}: the shipped model is not installed; pass a checkpoint folder")
+    if isinstance(folder_or_preset, str) and folder_or_preset in PRESETS:
+        log.warning("preset %s: randomly initialised weights (untrained)", folder_or_preset)
+        classes = scannet20()
+        return ODIN(getattr(presets, folder_or_preset)(num_classes=len(classes))), classes, None
+    folder = Path(folder_or_preset)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not a checkpoint folder ({', '.join(CHECKPOINT_FILES)}) "
+                         f"nor a preset name ({', '.join(PRESETS)})")
+    config = load_config(folder / "config.yaml", ODINConfig)
+    classes = _read_classes(folder / "classes.json")
+    state = _read_weights(folder / "model.safetensors")
+    model = ODIN(config)
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise InputError(f"{folder / 'model.safetensors'}: weights do not match config.yaml "
+                         f"(missing {sorted(missing)[:3]}, unexpected {sorted(unexpected)[:3]})")
+    return model, classes, folder
+
+
+def load_model(folder_or_preset: str | Path | None = None, *, device: str | torch.device = "cpu",
+               **options) -> Segmenter:
+    """A :class:`Segmenter` for a checkpoint folder (DESIGN.md section 5: model.safetensors,
+    config.yaml, classes.json), a preset name (``"odin_tiny"``..., random weights) or, with
+    None, the shipped model. ``options`` are :class:`SegmenterConfig` fields; they override
+    the folder's optional ``inference.yaml`` (the settings that suit that model)."""
+    from odinseg.config import config_from_dict, config_to_dict, load_config
+
+    model, classes, folder = build_model(folder_or_preset)
+    config = SegmenterConfig()
+    if folder is not None and (folder / INFERENCE_FILE).is_file():
+        config = load_config(folder / INFERENCE_FILE, SegmenterConfig)
+    unknown = sorted(set(options) - set(config_to_dict(config)))
+    if unknown:
+        raise InputError(f"{unknown[0]}: not a Segmenter option (expected one of "
+                         f"{', '.join(config_to_dict(config))})")
+    config = dataclasses.replace(config, **options) if options else config
+    config_from_dict(SegmenterConfig, config_to_dict(config))  # type-checks the overrides
+    return Segmenter(model, classes, config=config, device=device)
+
+
+def save_model(model: torch.nn.Module, config, classes: ClassList, folder: str | Path, *,
+               half: bool = False) -> Path:
+    """Write a checkpoint folder: model.safetensors (fp16 with ``half``), config.yaml (the
+    model's ODINConfig), classes.json."""
+    from safetensors.torch import save_file
+
+    from odinseg.config import save_config
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    state = {k: (v.half() if half and v.is_floating_point() else v).detach().cpu().contiguous()
+             for k, v in model.state_dict().items()}
+    save_file(state, str(folder / "model.safetensors"))
+    save_config(config, folder / "config.yaml")
+    (folder / "classes.json").write_text(json.dumps(classes.to_json(), indent=1) + "\n", encoding="utf-8")
+    return folder

@@ -1,0 +1,161 @@
+"""The points instances are predicted on, when the caller has no mesh, and the pixel -> point
+map that turns 3D masks into per-frame 2D masks.
+
+Sensor cloud: every valid depth pixel (full resolution) is unprojected and the points are
+mean-pooled into 2 cm voxels (keys ``round(xyz / voxel_size)`` in float64, the model's grid
+when its internal origin lies on the 16 cm lattice), with the mean colour and the mean
+per-pixel normal of each voxel. Views are processed in chunks whose per-voxel sums are merged
+afterwards, so memory grows with the number of occupied voxels, not with the views; the
+merge is exact because a voxel's mean point lies inside that voxel (so it re-voxelizes to the
+same key). ``sensor_cloud_reference`` pools all pixels at once, for tests.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from odinseg.errors import InputError
+from odinseg.geometry import knn, scatter_mean, unproject, voxelize
+
+VOXEL_SIZE = 0.02
+# A pixel maps to the nearest target point only when it lies within this distance (metres).
+PIXEL_MATCH_DISTANCE = 0.05
+# Depth jumps above this fraction of the depth make no normal (occlusion boundaries).
+_NORMAL_MAX_JUMP = 0.1
+# Columns of a voxel-sum row: xyz sum (3), rgb sum (3), normal sum (3), pixel count (1).
+_SUM_COLUMNS = 10
+
+
+def pixel_normals(xyz: torch.Tensor, valid: torch.Tensor, cam_to_world: torch.Tensor) -> torch.Tensor:
+    """Per-pixel unit normals from the unprojected depth map, facing the camera.
+
+    xyz: [V,H,W,3] world points; valid: [V,H,W]; cam_to_world: [V,4,4]. The normal of pixel
+    (i, j) is the cross product of the steps to its right and lower neighbours (left/upper at
+    the last column/row); where those neighbours are missing or across a depth jump, the unit
+    vector towards the camera. Returns [V,H,W,3] (same dtype as xyz).
+    """
+    if xyz.shape[1] < 2 or xyz.shape[2] < 2:
+        centre = cam_to_world[:, None, None, :3, 3].to(xyz.dtype)
+        return torch.nn.functional.normalize(centre - xyz, dim=-1)
+    right = torch.cat([xyz[:, :, 1:] - xyz[:, :, :-1], xyz[:, :, -1:] - xyz[:, :, -2:-1]], 2)
+    down = torch.cat([xyz[:, 1:] - xyz[:, :-1], xyz[:, -1:] - xyz[:, -2:-1]], 1)
+    right_ok = torch.cat([valid[:, :, 1:] & valid[:, :, :-1], valid[:, :, -1:] & valid[:, :, -2:-1]], 2)
+    down_ok = torch.cat([valid[:, 1:] & valid[:, :-1], valid[:, -1:] & valid[:, -2:-1]], 1)
+    centre = cam_to_world[:, None, None, :3, 3].to(xyz.dtype)  # [V,1,1,3]
+    to_camera = centre - xyz  # [V,H,W,3]
+    distance = to_camera.norm(dim=-1)
+    small_steps = (right.norm(dim=-1) < _NORMAL_MAX_JUMP * distance) & \
+                  (down.norm(dim=-1) < _NORMAL_MAX_JUMP * distance)
+    normal = torch.cross(right, down, dim=-1)
+    length = normal.norm(dim=-1)
+    good = right_ok & down_ok & small_steps & (length > 1e-12)
+    normal = torch.where(good[..., None], normal / length.clamp_min(1e-12)[..., None], to_camera
+                         / distance.clamp_min(1e-12)[..., None])
+    flip = (normal * to_camera).sum(-1) < 0
+    return torch.where(flip[..., None], -normal, normal)
+
+
+def view_voxel_sums(depth: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
+                    rgb: torch.Tensor, voxel_size: float = VOXEL_SIZE) -> torch.Tensor:
+    """Per-voxel sums of a few views' valid pixels.
+
+    depth: [V,H,W], intrinsics: [V,3,3], cam_to_world: [V,4,4], rgb: [V,3,H,W] uint8.
+    Returns [N,10] float64 rows (xyz sum, rgb sum, normal sum, pixel count), one per occupied
+    voxel, for :func:`merge_voxel_sums`.
+    """
+    xyz, valid = unproject(depth.to(torch.float64), intrinsics.to(torch.float64),
+                           cam_to_world.to(torch.float64))  # [V,H,W,3], [V,H,W]
+    normals = pixel_normals(xyz, valid, cam_to_world.to(torch.float64))
+    colors = rgb.permute(0, 2, 3, 1).to(torch.float64)  # [V,H,W,3]
+    rows = torch.cat([xyz, colors, normals, torch.ones_like(xyz[..., :1])], -1)[valid]  # [P,10]
+    index, num = voxelize(rows[:, :3], voxel_size)
+    return rows.new_zeros(num, _SUM_COLUMNS).index_add_(0, index, rows)
+
+
+def merge_voxel_sums(sums: list[torch.Tensor], voxel_size: float = VOXEL_SIZE
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Merge per-chunk voxel sums into the cloud: (points [M,3] float32 voxel means,
+    colors [M,3] uint8, normals [M,3] float32 unit). Voxels are in ascending key order."""
+    rows = torch.cat(sums) if sums else torch.zeros(0, _SUM_COLUMNS, dtype=torch.float64)
+    if rows.shape[0] == 0:
+        raise InputError("depth: no valid depth reading in any view (expected depth > 0 for 3D mode)")
+    means = rows[:, :3] / rows[:, 9:]  # each chunk voxel's mean point: inside its voxel
+    index, num = voxelize(means, voxel_size)
+    total = rows.new_zeros(num, _SUM_COLUMNS).index_add_(0, index, rows)
+    count = total[:, 9:]
+    points = (total[:, :3] / count).to(torch.float32)
+    colors = (total[:, 3:6] / count).round().clamp(0, 255).to(torch.uint8)
+    normals = torch.nn.functional.normalize(total[:, 6:9], dim=-1)
+    return points, colors, _nonzero_normals(normals).to(torch.float32)
+
+
+def _nonzero_normals(normals: torch.Tensor) -> torch.Tensor:
+    """Opposite normals can cancel in a voxel: give those rows +z."""
+    bad = normals.norm(dim=-1) < 0.5
+    if bool(bad.any()):
+        normals = normals.clone()
+        normals[bad] = normals.new_tensor([0.0, 0.0, 1.0])
+    return normals
+
+
+def sensor_cloud(depth: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
+                 rgb: torch.Tensor, *, voxel_size: float = VOXEL_SIZE, views_per_chunk: int = 8
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The voxelized sensor point cloud of V views: (points [M,3], colors [M,3] uint8,
+    normals [M,3]) in world coordinates. Shapes as :func:`view_voxel_sums`."""
+    sums = [view_voxel_sums(depth[v:v + views_per_chunk], intrinsics[v:v + views_per_chunk],
+                            cam_to_world[v:v + views_per_chunk], rgb[v:v + views_per_chunk], voxel_size)
+            for v in range(0, depth.shape[0], views_per_chunk)]
+    return merge_voxel_sums(sums, voxel_size)
+
+
+def sensor_cloud_reference(depth, intrinsics, cam_to_world, rgb, *, voxel_size: float = VOXEL_SIZE
+                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Reference for :func:`sensor_cloud`: all pixels at once, scatter_mean per voxel."""
+    xyz, valid = unproject(depth.to(torch.float64), intrinsics.to(torch.float64),
+                           cam_to_world.to(torch.float64))
+    normals = pixel_normals(xyz, valid, cam_to_world.to(torch.float64))[valid]
+    colors = rgb.permute(0, 2, 3, 1).to(torch.float64)[valid]
+    points = xyz[valid]
+    if points.shape[0] == 0:
+        raise InputError("depth: no valid depth reading in any view (expected depth > 0 for 3D mode)")
+    index, num = voxelize(points, voxel_size)
+    mean_normals = torch.nn.functional.normalize(scatter_mean(normals, index, num), dim=-1)
+    return (scatter_mean(points, index, num).to(torch.float32),
+            scatter_mean(colors, index, num).round().clamp(0, 255).to(torch.uint8),
+            _nonzero_normals(mean_normals).to(torch.float32))
+
+
+def estimate_normals(points: torch.Tensor, k: int = 16) -> torch.Tensor:
+    """Unit normals of a point cloud by PCA of each point's k nearest neighbours (smallest
+    eigenvector of the neighbourhood covariance), oriented towards +z where ambiguous.
+    points: [M,3] -> [M,3] float32."""
+    k = min(k, points.shape[0])
+    _, index = knn(points, points, k)  # [M,k]
+    neighbours = points.to(torch.float64)[index]  # [M,k,3]
+    centred = neighbours - neighbours.mean(1, keepdim=True)
+    covariance = centred.transpose(1, 2) @ centred  # [M,3,3]
+    normals = torch.linalg.eigh(covariance).eigenvectors[..., 0]  # ascending eigenvalues
+    normals = torch.where((normals[:, 2:] < 0), -normals, normals)
+    return _nonzero_normals(torch.nn.functional.normalize(normals, dim=-1)).to(torch.float32)
+
+
+def pixel_to_point(depth: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
+                   points: torch.Tensor, *, max_distance: float = PIXEL_MATCH_DISTANCE,
+                   views_per_chunk: int = 4) -> torch.Tensor:
+    """The target point each pixel sees: [V,H,W] int64, -1 for pixels without depth or whose
+    3D point has no target point within ``max_distance``. depth [V,H,W], intrinsics [V,3,3],
+    cam_to_world [V,4,4], points [M,3]."""
+    out = torch.full(depth.shape, -1, dtype=torch.int64)
+    reference = points.to(torch.float32)
+    for v in range(0, depth.shape[0], views_per_chunk):
+        xyz, valid = unproject(depth[v:v + views_per_chunk], intrinsics[v:v + views_per_chunk],
+                               cam_to_world[v:v + views_per_chunk])
+        query = xyz[valid].to(torch.float32)
+        if query.shape[0] == 0:
+            continue
+        distance, index = knn(query, reference, 1)
+        nearest = torch.where(distance[:, 0] <= max_distance, index[:, 0], torch.full_like(index[:, 0], -1))
+        chunk = out[v:v + views_per_chunk]
+        chunk[valid] = nearest
+    return out
