@@ -75,11 +75,12 @@ def test_instance_files_round_trip_exactly(tmp_path):
 def test_read_int_file_errors(tmp_path):
     path = tmp_path / "x.txt"
     path.write_text("1\n2\nabc\n4\n")
-    with pytest.raises(InputError, match=r"x.txt line 3: expected an integer, got b'abc'"):
+    with pytest.raises(InputError, match=r"x.txt line 3: expected one integer, got b'abc'"):
         read_int_file(path)
-    path.write_text("1\n2 3\n")
-    with pytest.raises(InputError, match="x.txt line 2: expected one integer per line"):
-        read_int_file(path)
+    for text in ("1\n2 3\n", "1\n\n3\n", "1\n99999999999999999999\n"):
+        path.write_text(text)
+        with pytest.raises(InputError, match="x.txt line 2: expected one integer"):
+            read_int_file(path)
     path.write_text("1\n0\n1\n")
     with pytest.raises(InputError, match=r"x.txt: 3 lines, expected 4 \(from the mesh\)"):
         read_int_file(path, num_lines=4, expected="from the mesh")
@@ -211,7 +212,7 @@ def test_cli_semantic(tmp_path, capsys):
     ("label", "scene0001_00.txt line 1: label id 99 is not in the scannet label space"),
     ("score", r"scene0001_00.txt line 1: score 7 is outside \[0, 1\]"),
     ("unreadable", "scene0001_00_1.txt: cannot read"),
-    ("gt", "gt/scene0001_00.txt line 2: expected an integer"),
+    ("gt", "gt/scene0001_00.txt line 2: expected one integer"),
 ])
 def test_cli_errors_are_one_line(tmp_path, capsys, breakage, message):
     preds, gts = small_dataset()
@@ -238,3 +239,13 @@ def test_cli_errors_are_one_line(tmp_path, capsys, breakage, message):
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1
     assert message in err or __import__("re").search(message, err), err
+
+
+def test_cli_module_import_is_light_and_exports_are_lazy():
+    import subprocess
+    import sys
+
+    code = ("import sys, odinseg.evaluation.cli, odinseg.evaluation as e; "
+            "assert 'numpy' not in sys.modules, 'numpy imported'; "
+            "assert callable(e.evaluate_instances) and 'numpy' in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True)

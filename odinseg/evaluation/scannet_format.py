@@ -29,14 +29,6 @@ def _read_bytes(path: Path) -> bytes:
         raise InputError(f"{path}: cannot read ({error.strerror or error})") from None
 
 
-def _split_lines(data: bytes, path: Path) -> list[bytes]:
-    lines = data.splitlines()
-    for number, line in enumerate(lines, start=1):
-        if len(line.split()) != 1:
-            raise InputError(f"{path} line {number}: expected one integer per line, got {line[:40]!r}")
-    return lines
-
-
 def read_int_file(path: str | Path, *, num_lines: int | None = None, expected: str = "") -> np.ndarray:
     """One integer per line -> ``int64 [N]``. ``num_lines`` checks the count (``expected``
     says where that count comes from, for the message)."""
@@ -44,16 +36,16 @@ def read_int_file(path: str | Path, *, num_lines: int | None = None, expected: s
     data = _read_bytes(path)
     values = _parse_binary_lines(data)
     if values is None:
-        lines = _split_lines(data, path)
-        try:
+        lines = data.splitlines()
+        try:  # int() per line: a line with two numbers, or none, fails too
             values = np.array(lines, dtype=np.int64) if lines else np.zeros(0, np.int64)
         except (ValueError, OverflowError):
             for number, line in enumerate(lines, start=1):
                 try:
-                    int(line)
-                except ValueError:
-                    raise InputError(f"{path} line {number}: expected an integer, got {line[:40]!r}") from None
-            raise InputError(f"{path}: integer out of range") from None
+                    np.int64(int(line))
+                except (ValueError, OverflowError):
+                    raise InputError(f"{path} line {number}: expected one integer, got {line[:40]!r}") from None
+            raise
     if num_lines is not None and len(values) != num_lines:
         source = f" ({expected})" if expected else ""
         raise InputError(f"{path}: {len(values)} lines, expected {num_lines}{source}")
