@@ -506,3 +506,190 @@ def test_mask2former_r50_backbone_and_pixel_decoder_into_a_model():
     torch.testing.assert_close(state["pixel_decoder.input_proj.res5.0.weight"],
                                source["sem_seg_head.pixel_decoder.input_proj.0.0.weight"])
     model.load_state_dict(state)
+
+
+# ---------------------------------------------------------------------------- mask decoder, ODIN
+
+
+def mask2former_predictor_state(make: DistinctValues, *, d: int, ffn: int, layers: int, queries: int,
+                                classes: int, mask_dim: int, odin: bool) -> dict[str, torch.Tensor]:
+    """MultiScaleMaskedTransformerDecoder keys (input_proj is an empty Sequential when the
+    pixel-decoder width equals d); ODIN adds its 3D position MLP ``pe_layer``."""
+    s = {}
+    for i in range(layers):
+        for group, attn in (("transformer_self_attention_layers", "self_attn"),
+                            ("transformer_cross_attention_layers", "multihead_attn")):
+            p = f"{group}.{i}"
+            s[f"{p}.{attn}.in_proj_weight"], s[f"{p}.{attn}.in_proj_bias"] = make(3 * d, d), make(3 * d)
+            s[f"{p}.{attn}.out_proj.weight"], s[f"{p}.{attn}.out_proj.bias"] = make(d, d), make(d)
+            s[f"{p}.norm.weight"], s[f"{p}.norm.bias"] = make(d), make(d)
+        p = f"transformer_ffn_layers.{i}"
+        s[f"{p}.linear1.weight"], s[f"{p}.linear1.bias"] = make(ffn, d), make(ffn)
+        s[f"{p}.linear2.weight"], s[f"{p}.linear2.bias"] = make(d, ffn), make(d)
+        s[f"{p}.norm.weight"], s[f"{p}.norm.bias"] = make(d), make(d)
+    s["decoder_norm.weight"], s["decoder_norm.bias"] = make(d), make(d)
+    s["query_feat.weight"], s["query_embed.weight"] = make(queries, d), make(queries, d)
+    s["level_embed.weight"] = make(3, d)
+    s["class_embed.weight"], s["class_embed.bias"] = make(classes + 1, d), make(classes + 1)
+    for i, out_f in enumerate((d, d, mask_dim)):
+        s[f"mask_embed.layers.{i}.weight"], s[f"mask_embed.layers.{i}.bias"] = make(out_f, d), make(out_f)
+    if odin:
+        head = "pe_layer.position_embedding_head"
+        s[f"{head}.0.weight"], s[f"{head}.0.bias"] = make(d, 3, 1), make(d)
+        s[f"{head}.1.weight"], s[f"{head}.1.bias"] = make(d), make(d)
+        s[f"{head}.3.weight"], s[f"{head}.3.bias"] = make(d, d, 1), make(d)
+    return {"sem_seg_head.predictor." + k: v for k, v in s.items()}
+
+
+def odin_panet_state(make: DistinctValues, prefix: str, *, d: int, layers: int) -> dict[str, torch.Tensor]:
+    """ODIN's CrossViewPAnet (pre-norm cross-attention, FFN 4d, layer norm, MLP positions)."""
+    s = {}
+    for i in range(layers):
+        p = f"cross_view_attention_layers.{i}"
+        s[f"{p}.multihead_attn.in_proj_weight"], s[f"{p}.multihead_attn.in_proj_bias"] = make(3 * d, d), make(3 * d)
+        s[f"{p}.multihead_attn.out_proj.weight"], s[f"{p}.multihead_attn.out_proj.bias"] = make(d, d), make(d)
+        s[f"{p}.norm.weight"], s[f"{p}.norm.bias"] = make(d), make(d)
+        p = f"ffn_layers.{i}"
+        s[f"{p}.linear1.weight"], s[f"{p}.linear1.bias"] = make(4 * d, d), make(4 * d)
+        s[f"{p}.linear2.weight"], s[f"{p}.linear2.bias"] = make(d, 4 * d), make(d)
+        s[f"{p}.norm.weight"], s[f"{p}.norm.bias"] = make(d), make(d)
+        s[f"layer_norms.{i}.weight"], s[f"layer_norms.{i}.bias"] = make(d), make(d)
+    head = "pe_layer.position_embedding_head"
+    s[f"{head}.0.weight"], s[f"{head}.0.bias"] = make(d, 3), make(d)
+    s[f"{head}.1.weight"], s[f"{head}.1.bias"] = make(d), make(d)
+    s[f"{head}.3.weight"], s[f"{head}.3.bias"] = make(d, d), make(d)
+    return {prefix + k: v for k, v in s.items()}
+
+
+def odin_projection_state(make: DistinctValues, prefix: str, *, d: int, channels: int) -> dict:
+    """ODIN's res_to_trans / trans_to_res: Sequential(Conv2d 1x1, GroupNorm)."""
+    return {
+        f"{prefix}res_to_trans{{}}.0.weight": make(d, channels, 1, 1), f"{prefix}res_to_trans{{}}.0.bias": make(d),
+        f"{prefix}res_to_trans{{}}.1.weight": make(d), f"{prefix}res_to_trans{{}}.1.bias": make(d),
+        f"{prefix}trans_to_res{{}}.0.weight": make(channels, d, 1, 1), f"{prefix}trans_to_res{{}}.0.bias": make(channels),
+        f"{prefix}trans_to_res{{}}.1.weight": make(channels), f"{prefix}trans_to_res{{}}.1.bias": make(channels),
+    }
+
+
+def odin_tiny_model():
+    from odinseg.model.odin import ODIN
+    from odinseg.model.presets import odin_tiny
+
+    torch.manual_seed(0)
+    return ODIN(odin_tiny(num_classes=20))
+
+
+def official_odin_resnet18_state(model) -> dict[str, torch.Tensor]:
+    """An ODIN checkpoint (ResNet backbone) with the sizes of our odin_tiny preset."""
+    cfg = model.config
+    d, make = cfg.pixel_decoder.dim, DistinctValues()
+    tv = torchvision_resnet_state(18, counter=False)
+    source = {"backbone." + k: torch.from_numpy(v) for k, v in official_torchvision_to_d2(tv).items()
+              if not k.startswith("stem.fc")}
+    for stage, layers in zip(("res3", "res4", "res5"), cfg.fusion.backbone_layers):
+        channels = model.backbone.out_channels[stage]
+        for key, value in odin_projection_state(make, "backbone.", d=d, channels=channels).items():
+            name, rest = key.split("{}")
+            source[f"{name}.{stage}{rest}"] = value
+        source.update(odin_panet_state(make, f"backbone.cross_view_attn.{stage}.", d=d, layers=layers))
+    source.update(mask2former_pixel_decoder_state(
+        in_channels=tuple(model.backbone.out_channels.values()), d=d, layers=cfg.pixel_decoder.num_layers,
+        heads=cfg.pixel_decoder.num_heads, points=cfg.pixel_decoder.num_points,
+        ffn=cfg.pixel_decoder.ffn_dim, output_kernel=1, odin=True))
+    for level in range(3):
+        source.update(odin_panet_state(make, f"sem_seg_head.pixel_decoder.cross_view_attn.{level}.", d=d,
+                                       layers=cfg.fusion.decoder_layers))
+    source.update(mask2former_predictor_state(
+        make, d=cfg.decoder.dim, ffn=cfg.decoder.ffn_dim, layers=cfg.decoder.layers,
+        queries=cfg.decoder.num_queries, classes=20, mask_dim=cfg.decoder.mask_dim, odin=True))
+    source["criterion.empty_weight"] = torch.ones(21)
+    return source
+
+
+ODIN_EXPECTED = {  # official -> ours, written out by hand
+    "backbone.stem.conv1.norm.bias": "backbone.bn1.bias",
+    "backbone.res5.1.conv2.weight": "backbone.layer4.1.conv2.weight",
+    "backbone.res_to_trans.res3.1.bias": "backbone_fusion.res3.res_to_trans.1.bias",
+    "backbone.trans_to_res.res5.0.weight": "backbone_fusion.res5.trans_to_res.0.weight",
+    "backbone.cross_view_attn.res4.cross_view_attention_layers.1.multihead_attn.in_proj_weight":
+        "backbone_fusion.res4.cross_view_attn.layers.1.attn.in_proj_weight",
+    "backbone.cross_view_attn.res4.cross_view_attention_layers.0.norm.weight":
+        "backbone_fusion.res4.cross_view_attn.layers.0.norm.weight",
+    "backbone.cross_view_attn.res5.layer_norms.0.weight": "backbone_fusion.res5.cross_view_attn.layers.0.norm_out.weight",
+    "backbone.cross_view_attn.res3.ffn_layers.0.linear2.bias": "backbone_fusion.res3.cross_view_attn.layers.0.ffn.linear2.bias",
+    "backbone.cross_view_attn.res3.pe_layer.position_embedding_head.1.weight": "backbone_fusion.res3.cross_view_attn.pe_layer.1.weight",
+    "sem_seg_head.pixel_decoder.cross_view_attn.2.ffn_layers.0.linear1.weight": "decoder_fusion.2.layers.0.ffn.linear1.weight",
+    "sem_seg_head.pixel_decoder.cross_view_attn.0.pe_layer.position_embedding_head.3.weight": "decoder_fusion.0.pe_layer.3.weight",
+    "sem_seg_head.pixel_decoder.input_proj.0.0.weight": "pixel_decoder.input_proj.res5.0.weight",
+    "sem_seg_head.pixel_decoder.layer_1.bias": "pixel_decoder.output_conv.0.bias",
+    "sem_seg_head.predictor.class_embed.weight": "mask_decoder.class_head.class_embed.weight",
+    "sem_seg_head.predictor.pe_layer.position_embedding_head.0.weight": "mask_decoder.pe_layer.position_embedding_head.0.weight",
+    "sem_seg_head.predictor.transformer_cross_attention_layers.5.multihead_attn.out_proj.bias":
+        "mask_decoder.transformer_cross_attention_layers.5.multihead_attn.out_proj.bias",
+    "sem_seg_head.predictor.mask_embed.layers.2.weight": "mask_decoder.mask_embed.layers.2.weight",
+}
+
+
+def test_official_odin_checkpoint_fills_every_weight_of_our_model():
+    from odinseg.model.convert import convert_odin
+
+    model = odin_tiny_model()
+    source = official_odin_resnet18_state(model)
+    state, report = convert_odin(source, model)
+    assert report.complete, report.summary()
+    assert report.dropped == ["criterion.empty_weight"]
+    assert set(state) == set(model.state_dict())
+    for official, ours in ODIN_EXPECTED.items():
+        torch.testing.assert_close(state[ours], source[official], rtol=0, atol=0)
+    model.load_state_dict(state)
+
+
+def test_mask2former_checkpoint_into_odin_reports_the_3d_parts_missing():
+    model = odin_tiny_model()
+    source = {k: v for k, v in official_odin_resnet18_state(model).items()
+              if "cross_view_attn" not in k and "res_to_trans" not in k and "trans_to_res" not in k
+              and "pe_layer" not in k and "layer_1" not in k}
+    make = DistinctValues()
+    d = model.config.pixel_decoder.dim
+    source["sem_seg_head.pixel_decoder.layer_1.weight"] = make(d, d, 3, 3)  # Mask2Former's 3x3
+    source["sem_seg_head.predictor.class_embed.weight"] = make(81, d)  # COCO: 80 classes
+    source["sem_seg_head.predictor.class_embed.bias"] = make(81)
+    state, report = convert_mask2former(source, model)
+    assert not report.unexpected
+    assert sorted(m.split(" ")[0] for m in report.mismatched) == [
+        "sem_seg_head.pixel_decoder.layer_1.weight", "sem_seg_head.predictor.class_embed.bias",
+        "sem_seg_head.predictor.class_embed.weight"]
+    missing_parts = {k.split(".")[0] for k in report.missing}
+    assert missing_parts == {"backbone_fusion", "decoder_fusion", "pixel_decoder", "mask_decoder"}
+    assert all(k.startswith(("backbone_fusion.", "decoder_fusion.", "pixel_decoder.output_conv.",
+                             "mask_decoder.pe_layer.", "mask_decoder.class_head."))
+               for k in report.missing)
+    torch.testing.assert_close(state["mask_decoder.query_feat.weight"],
+                               source["sem_seg_head.predictor.query_feat.weight"])
+
+
+def test_official_odin_swin_backbone_fusion_keys():
+    from odinseg.model.convert import convert_odin
+    from odinseg.model.fusion import CrossViewFusion
+
+    model = nn.Module()
+    model.backbone = tiny_swin()
+    model.backbone_fusion = nn.ModuleDict({
+        stage: CrossViewFusion(model.backbone.out_channels[stage], 16, 1, heads=2) for stage in ("res3", "res4", "res5")
+    })
+    make = DistinctValues()
+    source = {"backbone." + k: v for k, v in
+              official_swin_state(embed=32, heads=(1, 2, 4, 8), window=4, classifier=False, d2=True).items()}
+    for index, stage in ((1, "res3"), (2, "res4"), (3, "res5")):
+        channels = model.backbone.out_channels[stage]
+        for key, value in odin_projection_state(make, f"backbone.layers.{index}.", d=16, channels=channels).items():
+            source[key.replace("{}", "")] = value
+        source.update(odin_panet_state(make, f"backbone.layers.{index}.cross_view_attn.", d=16, layers=1))
+    state, report = convert_odin(source, model)
+    assert report.complete, report.summary()
+    torch.testing.assert_close(state["backbone_fusion.res4.trans_to_res.0.weight"],
+                               source["backbone.layers.2.trans_to_res.0.weight"])
+    torch.testing.assert_close(state["backbone_fusion.res5.cross_view_attn.layers.0.attn.in_proj_bias"],
+                               source["backbone.layers.3.cross_view_attn.cross_view_attention_layers.0.multihead_attn.in_proj_bias"])
+    torch.testing.assert_close(state["backbone.layers.2.blocks.1.attn.qkv.weight"],
+                               source["backbone.layers.2.blocks.1.attn.qkv.weight"])

@@ -473,6 +473,8 @@ class ModelPrefixes:
     backbone: str = "backbone."
     pixel_decoder: str = "pixel_decoder."
     mask_decoder: str = "mask_decoder."
+    backbone_fusion: str = "backbone_fusion."  # ModuleDict res3..res5 of CrossViewFusion
+    decoder_fusion: str = "decoder_fusion."  # ModuleList over strides 32, 16, 8
 
 
 MASK2FORMER_DROPPED = ("criterion.", "pixel_mean", "pixel_std")
@@ -501,3 +503,97 @@ def convert_mask2former(
         ("sem_seg_head.predictor.", prefixes.mask_decoder, rename_mask2former_predictor),
     ]
     return convert_with(source, target, _prefixed(rules, MASK2FORMER_DROPPED))
+
+
+_PANET_ATTENTION = re.compile(r"cross_view_attention_layers\.(\d+)\.(multihead_attn|norm)\.(.+)")
+_PANET_FFN = re.compile(r"ffn_layers\.(\d+)\.(.+)")
+_PANET_NORM = re.compile(r"layer_norms\.(\d+)\.(.+)")
+
+
+def rename_odin_cross_view(key: str) -> str | None:
+    """ODIN's ``CrossViewPAnet`` -> our ``CrossViewAttention`` (odinseg.model.fusion).
+
+    Layer i's pre-norm cross-attention (``cross_view_attention_layers.i``: ``multihead_attn``,
+    ``norm``), its FFN (``ffn_layers.i``) and the norm after it (``layer_norms.i``) become
+    ``layers.i.{attn, norm, ffn, norm_out}``; the shared relative-position MLP
+    ``pe_layer.position_embedding_head`` becomes ``pe_layer`` (ODIN's MLP variant, which its
+    training scripts select; the Conv1d variant has other shapes and is reported mismatched).
+    """
+    match = _PANET_ATTENTION.fullmatch(key)
+    if match is not None:
+        index, part, rest = match.groups()
+        return f"layers.{index}.{'attn' if part == 'multihead_attn' else 'norm'}.{rest}"
+    match = _PANET_FFN.fullmatch(key)
+    if match is not None:
+        return f"layers.{match.group(1)}.ffn.{match.group(2)}"
+    match = _PANET_NORM.fullmatch(key)
+    if match is not None:
+        return f"layers.{match.group(1)}.norm_out.{match.group(2)}"
+    if key.startswith("pe_layer.position_embedding_head."):
+        return "pe_layer." + key[len("pe_layer.position_embedding_head."):]
+    return key
+
+
+_ODIN_RESNET_FUSION = re.compile(r"(cross_view_attn|res_to_trans|trans_to_res)\.(res[345])\.(.+)")
+_ODIN_SWIN_FUSION = re.compile(r"layers\.([123])\.(cross_view_attn|res_to_trans|trans_to_res)\.(.+)")
+_ODIN_DECODER_FUSION = re.compile(r"cross_view_attn\.([012])\.(.+)")
+
+
+def _odin_backbone_fusion(key: str) -> tuple[str, str, str] | None:
+    """ODIN backbone key -> (stage, part, rest) when it belongs to the 3D fusion."""
+    match = _ODIN_RESNET_FUSION.fullmatch(key)
+    if match is not None:
+        part, stage, rest = match.groups()
+        return stage, part, rest
+    match = _ODIN_SWIN_FUSION.fullmatch(key)
+    if match is not None:
+        index, part, rest = match.groups()
+        return f"res{int(index) + 2}", part, rest
+    return None
+
+
+def convert_odin(
+    source: Mapping[str, torch.Tensor], target: nn.Module | Mapping[str, torch.Tensor],
+    *, backbone: nn.Module | None = None, prefixes: ModelPrefixes | None = None,
+) -> tuple[dict[str, torch.Tensor], ConversionReport]:
+    """Official ODIN checkpoint (ResNet or Swin) -> our ODIN model, 3D layers included.
+
+    ODIN's backbone fusion sits in the backbone (ResNet: ``backbone.{cross_view_attn,
+    res_to_trans,trans_to_res}.res{3,4,5}``; Swin: ``backbone.layers.{1,2,3}.*``) and its
+    decoder fusion in the pixel decoder (``cross_view_attn.{0,1,2}`` for strides 32, 16, 8);
+    here they go to ``backbone_fusion`` / ``decoder_fusion``. The rest is as for Mask2Former.
+    """
+    prefixes = prefixes or ModelPrefixes()
+    if backbone is None:
+        if not isinstance(target, nn.Module):
+            raise InputError("convert_odin: pass backbone= when target is a state dict")
+        backbone = target.get_submodule(prefixes.backbone.rstrip("."))
+    backbone_source = {k[len("backbone."):]: v for k, v in source.items() if k.startswith("backbone.")}
+    backbone_rename = _backbone_rename(backbone_source, backbone)
+    decoder_prefix = "sem_seg_head.pixel_decoder."
+
+    def rename(key: str) -> str | None:
+        if key.startswith(MASK2FORMER_DROPPED):
+            return None
+        if key.startswith("backbone."):
+            inner = key[len("backbone."):]
+            fusion = _odin_backbone_fusion(inner)
+            if fusion is None:
+                new = backbone_rename(inner)
+                return None if new is None else prefixes.backbone + new
+            stage, part, rest = fusion
+            rest = rename_odin_cross_view(rest) if part == "cross_view_attn" else rest
+            return f"{prefixes.backbone_fusion}{stage}.{part}.{rest}"
+        if key.startswith(decoder_prefix):
+            inner = key[len(decoder_prefix):]
+            match = _ODIN_DECODER_FUSION.fullmatch(inner)
+            if match is not None:
+                level, rest = match.groups()
+                return f"{prefixes.decoder_fusion}{level}.{rename_odin_cross_view(rest)}"
+            return prefixes.pixel_decoder + rename_mask2former_pixel_decoder(inner)
+        if key.startswith("sem_seg_head.predictor."):
+            inner = key[len("sem_seg_head.predictor."):]
+            return prefixes.mask_decoder + rename_mask2former_predictor(inner)
+        return "<unmatched>." + key
+
+    return convert_with(source, target, rename)
