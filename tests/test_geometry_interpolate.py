@@ -69,6 +69,13 @@ def test_idw_gradcheck_and_errors():
     assert torch.autograd.gradcheck(lambda f: interpolate_idw(src, f, dst, 4), (feats,))
     with pytest.raises(InputError, match="src_feats"):
         interpolate_idw(src, feats[:5], dst, 4)
+    bad = dst.clone()
+    bad[0, 0] = float("nan")
+    with pytest.raises(InputError, match="dst_xyz"):
+        interpolate_idw(src, feats, bad, 4)
+    with pytest.raises(InputError, match="src_offsets"):
+        interpolate_idw(src, feats, dst, 4, src_offsets=torch.tensor([0, 3]),
+                        dst_offsets=torch.tensor([0, 6]))
 
 
 def test_gather_with_knn_indices_gradcheck():

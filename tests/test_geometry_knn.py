@@ -202,3 +202,48 @@ def test_cuda_matches_cpu(backend):
     cuda = knn(query.cuda(), reference.cuda(), 8, query_offsets=qo.cuda(),
                reference_offsets=ro.cuda(), backend=backend)
     assert_same((cuda[0].cpu(), cuda[1].cpu()), cpu)
+
+
+@pytest.mark.parametrize("backend", FAST_BACKENDS)
+def test_fine_spacing_far_from_origin_float32(backend):
+    # 1 mm spacing 5 km from the origin: float32 matmul expansion alone would be useless
+    g = torch.Generator().manual_seed(7)
+    points = (torch.tensor([5000.0, -3000.0, 20.0])
+              + 0.001 * torch.randint(0, 30, (600, 3), generator=g).float())
+    points = points + 1e-5 * torch.rand(600, 3, generator=g)
+    assert_same(knn(points, points, 8, backend=backend), knn(points, points, 8, backend="brute"))
+
+
+def test_chunked_stays_exact_with_low_precision_matmul():
+    g = torch.Generator().manual_seed(8)
+    points = torch.rand(300, 3, generator=g)
+    expected = knn(points, points, 8, backend="brute")
+    previous = torch.get_float32_matmul_precision()
+    try:
+        torch.set_float32_matmul_precision("medium")  # bfloat16 products allowed
+        assert_same(knn(points, points, 8, backend="chunked"), expected)
+    finally:
+        torch.set_float32_matmul_precision(previous)
+
+
+def test_numpy_integer_k_and_bad_chunk_bytes():
+    import numpy as np
+
+    points = torch.rand(10, 3)
+    assert knn(points, points, np.int64(3))[1].shape == (10, 3)
+    with pytest.raises(InputError, match="chunk_bytes"):
+        knn(points, points, 2, backend="chunked", chunk_bytes=0)
+    with pytest.raises(InputError, match="k"):
+        knn(points, points, 2.5)
+
+
+def test_chunked_error_bound_with_spread_out_block():
+    # two 1 mm-spaced clusters 1 km apart share one query block: the block centre is 500 m
+    # from every query, so the float32 expansion error dwarfs the neighbour spacing and only
+    # the error bound (more candidates where it cannot prove the top k) keeps it exact
+    g = torch.Generator().manual_seed(9)
+    cluster = 0.001 * torch.randint(0, 8, (200, 3), generator=g).float()
+    cluster = cluster + 1e-5 * torch.rand(200, 3, generator=g)
+    points = torch.cat([cluster, cluster.flip(0) + torch.tensor([1000.0, 0.0, 0.0])])
+    assert_same(knn(points, points, 8, backend="chunked"),
+                knn(points, points, 8, backend="brute"))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from odinseg.errors import InputError
-from odinseg.geometry.knn import knn
+from odinseg.geometry.knn import knn_named
 
 __all__ = ["interpolate_idw", "IDW_EPS"]
 
@@ -30,12 +30,15 @@ def interpolate_idw(
     destination whose scene has no source points gets 0. Returns [M,C] in the dtype of
     ``src_feats``, differentiable w.r.t. ``src_feats`` (neighbours and weights are constants).
     """
+    if src_xyz.ndim != 2:
+        raise InputError(f"src_xyz: expected shape [N,3], got {list(src_xyz.shape)}")
     if src_feats.ndim != 2 or src_feats.shape[0] != src_xyz.shape[0] \
             or not src_feats.is_floating_point():
         raise InputError(f"src_feats: expected a floating-point tensor [{src_xyz.shape[0]},C], "
                          f"got {src_feats.dtype} {list(src_feats.shape)}")
-    distances, indices = knn(dst_xyz, src_xyz, k, query_offsets=dst_offsets,
-                             reference_offsets=src_offsets, backend=backend)  # [M,k] each
+    distances, indices = knn_named(
+        dst_xyz, src_xyz, k, query_offsets=dst_offsets, reference_offsets=src_offsets,
+        backend=backend, names=("dst_xyz", "src_xyz", "dst_offsets", "src_offsets"))  # [M,k]
     found = indices >= 0
     weights = torch.where(found, 1.0 / (distances.to(torch.float64) + IDW_EPS), 0.0)
     total = weights.sum(dim=1, keepdim=True)

@@ -15,27 +15,29 @@ ulp may share a returned distance while keeping their key order.
 Backends (chosen in ``choose_backend``, the one place that decides):
 - ``"kdtree"``: scipy ``cKDTree`` per scene (built once per call), queried with parallel
   workers; the default on CPU.
-- ``"chunked"``: ``torch.cdist`` (direct differences, no matrix-product expansion) + ``topk``
-  over query chunks whose distance block fits a memory budget; the default on CUDA.
+- ``"chunked"``: squared distances by the matrix-product expansion (one ``addmm`` per block
+  of Z-ordered, centred queries) + ``topk``, the blocks sized to a memory budget; the default
+  on CUDA.
 - ``"brute"``: the reference: the full float64 distance matrix and a stable sort. Memory
   O(M N); for tests and small inputs.
 
 The fast backends return candidate sets (k + 1 or more neighbours by their own, slightly
 inexact, distances); the exact keys of the candidates are recomputed and sorted, and a row is
-accepted only when an error bound proves that no point outside its candidate set can enter
-its top k (ties at the k-th key included). Rows that fail are searched again with twice as
-many candidates (duplicate-heavy or lattice-like clouds), so the result is exact.
+accepted only when a rounding-error bound proves that no point outside its candidate set can
+enter its top k (ties at the k-th key included). Rows that fail are searched again with twice
+as many candidates (duplicate-heavy or lattice-like clouds), so the result is exact.
 """
 
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass
 
 import torch
 
 from odinseg.errors import InputError
 
-__all__ = ["knn", "knn_brute_force", "choose_backend", "KNN_BACKENDS"]
+__all__ = ["knn", "knn_named", "knn_brute_force", "choose_backend", "KNN_BACKENDS"]
 
 KNN_BACKENDS = ("auto", "kdtree", "chunked", "brute")
 # Default size of one distance block of the chunked backend.
@@ -161,10 +163,15 @@ def _scene_runs(scene: torch.Tensor, num_scenes: int) -> list[tuple[int, int, in
     return runs
 
 
+# A searcher's ``search(query [m,3], scene [m], width)`` returns ``width`` candidate rows per
+# query (-1 padded; rows arrive grouped by scene) and ``proves(kth_key [m]) -> [m] bool``:
+# True where no reference row of the query's scene outside the candidates can have a key
+# <= kth_key (float64 keys are within a few ulps of exact squared distances: _SLACK).
+_SLACK = 1e-12
+
+
 class _KDTreeSearcher:
     """Candidates from scipy cKDTree (float64), one tree per scene built on first use."""
-
-    relative_error = 1e-12
 
     def __init__(self, reference: torch.Tensor, offsets: torch.Tensor, workers: int):
         self.points = reference.detach().to("cpu", torch.float64).numpy()
@@ -181,12 +188,11 @@ class _KDTreeSearcher:
                                         compact_nodes=False)
         return self.trees[scene]
 
-    def search(self, query: torch.Tensor, scene: torch.Tensor, width: int
-               ) -> tuple[torch.Tensor, torch.Tensor]:
+    def search(self, query: torch.Tensor, scene: torch.Tensor, width: int):
         import numpy as np
 
         q = query.detach().to("cpu", torch.float64).numpy()
-        approx = np.full((q.shape[0], width), np.inf)
+        last = np.full(q.shape[0], np.inf)  # distance of the last candidate
         index = np.full((q.shape[0], width), -1, dtype=np.int64)
         for b, start, end in _scene_runs(scene.cpu(), len(self.offsets) - 1):
             num_ref = self.offsets[b + 1] - self.offsets[b]
@@ -194,46 +200,94 @@ class _KDTreeSearcher:
             if kk == 0:
                 continue
             d, i = self._tree(b).query(q[start:end], k=kk, workers=self.workers)
-            approx[start:end, :kk] = d.reshape(end - start, kk)
+            last[start:end] = d.reshape(end - start, kk)[:, -1]
             index[start:end, :kk] = i.reshape(end - start, kk) + self.offsets[b]
-        device = query.device
-        return torch.from_numpy(approx).to(device), torch.from_numpy(index).to(device)
+        # scipy's float64 distances are within a few ulps of the exact ones.
+        lower = torch.from_numpy(np.square(last) * (1 - 4 * _SLACK)).to(query.device)
+
+        def proves(kth_key: torch.Tensor) -> torch.Tensor:
+            return torch.isfinite(lower) & (lower > kth_key)
+
+        return torch.from_numpy(index).to(query.device), proves
+
+
+def _matmul_epsilon(dtype: torch.dtype, device: torch.device) -> float:
+    """Machine epsilon of a float matrix product under the current precision settings."""
+    if dtype == torch.float64:
+        return torch.finfo(torch.float64).eps
+    precision = torch.get_float32_matmul_precision()
+    if precision == "medium":  # bfloat16 products allowed
+        return 2.0**-7
+    tf32 = device.type == "cuda" and torch.backends.cuda.matmul.allow_tf32
+    return 2.0**-10 if precision == "high" or tf32 else torch.finfo(torch.float32).eps
+
+
+def _morton_order(points: torch.Tensor) -> torch.Tensor:
+    """Permutation sorting points [m,3] along a Z-order curve (10 bits per axis)."""
+    low = points.min(0).values
+    extent = (points.max(0).values - low).max().clamp(min=1e-30)
+    cells = ((points - low) / extent * 1023).long().clamp_(0, 1023)  # [m,3]
+    code = torch.zeros(points.shape[0], dtype=torch.int64, device=points.device)
+    for bit in range(10):
+        for axis in range(3):
+            code |= ((cells[:, axis] >> bit) & 1) << (3 * bit + axis)
+    return torch.argsort(code)
 
 
 class _ChunkedSearcher:
-    """Candidates from chunked direct-difference cdist + topk (any device)."""
+    """Candidates from |q|^2 + |r|^2 - 2 q.r in blocks (one addmm each) + topk, any device.
+
+    The queries of a scene are visited in Z order, so each block is spatially compact, and
+    both sides are centred on the block's query mean c. The expansion's rounding error for a
+    pair is at most gamma * (|q - c|^2 + |r - c|^2); a reference that could beat the k-th
+    key lies within sqrt(kth_key) of q, so |r - c| <= |q - c| + sqrt(kth_key), which bounds
+    the error of every competitor (see ``proves``).
+    """
 
     def __init__(self, reference: torch.Tensor, offsets: torch.Tensor, chunk_bytes: int):
-        dtype = reference.dtype if reference.dtype in (torch.float32, torch.float64) \
+        self.dtype = reference.dtype if reference.dtype in (torch.float32, torch.float64) \
             else torch.float32
-        self.reference = reference.detach().to(dtype)
+        self.reference = reference.detach().to(torch.float64)
         self.offsets = offsets.tolist()
         self.chunk_bytes = chunk_bytes
-        # cdist's direct evaluation is within a few ulps of the exact distance.
-        self.relative_error = 64 * torch.finfo(dtype).eps
+        self.gamma = 64 * _matmul_epsilon(self.dtype, reference.device)
 
-    def search(self, query: torch.Tensor, scene: torch.Tensor, width: int
-               ) -> tuple[torch.Tensor, torch.Tensor]:
-        q = query.detach().to(self.reference.dtype)
-        approx = q.new_full((q.shape[0], width), float("inf"))
-        index = torch.full((q.shape[0], width), -1, dtype=torch.int64, device=q.device)
-        elem = self.reference.element_size()
+    def search(self, query: torch.Tensor, scene: torch.Tensor, width: int):
+        num_query, device = query.shape[0], query.device
+        last = torch.full((num_query,), float("inf"), dtype=torch.float64, device=device)
+        radius = torch.zeros(num_query, dtype=torch.float64, device=device)  # |q - c|
+        index = torch.full((num_query, width), -1, dtype=torch.int64, device=device)
+        elem = torch.finfo(self.dtype).bits // 8
+        query = query.detach().to(torch.float64)
         for b, start, end in _scene_runs(scene, len(self.offsets) - 1):
             ref_start, ref_end = self.offsets[b], self.offsets[b + 1]
             num_ref = ref_end - ref_start
             kk = min(width, num_ref)
             if kk == 0:
                 continue
-            ref = self.reference[ref_start:ref_end]
-            # One block: the [rows, num_ref] distances plus topk's working copy.
-            rows = max(1, self.chunk_bytes // (2 * num_ref * elem))
-            for lo in range(start, end, rows):
-                hi = min(lo + rows, end)
-                block = torch.cdist(q[lo:hi], ref, compute_mode="donot_use_mm_for_euclid_dist")
-                d, i = block.topk(kk, dim=1, largest=False, sorted=True)
-                approx[lo:hi, :kk] = d
-                index[lo:hi, :kk] = i + ref_start
-        return approx, index
+            rows = start + _morton_order(query[start:end])  # [m_b] rows in Z order
+            reference = self.reference[ref_start:ref_end]  # [N_b,3] float64
+            # One block: the [block, N_b] squared distances plus topk's working copy.
+            block = max(1, self.chunk_bytes // (2 * num_ref * elem))
+            for lo in range(0, rows.numel(), block):
+                part = rows[lo:lo + block]
+                centre = query[part].mean(0)
+                q = (query[part] - centre).to(self.dtype)  # [c,3]
+                r = (reference - centre).to(self.dtype)  # [N_b,3]
+                d2 = torch.addmm((r * r).sum(1)[None], q, r.T, alpha=-2)  # [c,N_b]
+                d2 += (q * q).sum(1)[:, None]
+                d2_top, i = d2.topk(kk, dim=1, largest=False, sorted=True)
+                last[part] = d2_top[:, -1].to(torch.float64)
+                radius[part] = q.to(torch.float64).square().sum(1).sqrt()
+                index[part, :kk] = i + ref_start
+        gamma = self.gamma
+
+        def proves(kth_key: torch.Tensor) -> torch.Tensor:
+            reach = radius + kth_key.sqrt() * (1 + 1e-6)  # bounds |r - c| of competitors
+            error = gamma * (radius.square() + reach.square())
+            return torch.isfinite(last) & (last - error > kth_key * (1 + _SLACK))
+
+        return index, proves
 
 
 @dataclass
@@ -262,16 +316,13 @@ def _exact_from_candidates(req: _Request, searcher) -> tuple[torch.Tensor, torch
         width = req.k + 1
         while rows.numel():
             query = req.query[rows]
-            approx, candidates = searcher.search(query, req.query_scene[rows], width)
+            candidates, proves = searcher.search(query, req.query_scene[rows], width)
             key = _distance_key(query, req.reference, candidates)  # [m,width]
             key, candidates = _sort_by_key_then_index(key, candidates)
             top_key, top_index = key[:, :req.k], candidates[:, :req.k]
-            # Every point outside the candidate set has approximate distance >= last, so its
-            # key is >= lower; the top k is final when lower > the k-th key (ties included).
-            last = approx[:, -1].to(torch.float64)
-            lower = (last * (1 - searcher.relative_error)).square()
-            lower = lower.masked_fill(torch.isinf(last), float("-inf"))
-            done = (available[rows] <= width) | (lower > top_key[:, -1])
+            # Final when no outside point can reach the k-th key (ties included), or when
+            # the candidates are the whole scene.
+            done = (available[rows] <= width) | proves(top_key[:, -1])
             distances[rows[done]] = _distance_from_key(top_key[done], req.dtype)
             indices[rows[done]] = top_index[done]
             rows = rows[~done]
@@ -301,20 +352,51 @@ def knn(
     ``backend``: "auto" | "kdtree" | "chunked" | "brute" (see ``choose_backend``);
     ``chunk_bytes``: memory budget of one distance block of the chunked backend.
     """
-    _check_points("query", query)
-    _check_points("reference", reference)
+    return knn_named(query, reference, k, query_offsets=query_offsets,
+                     reference_offsets=reference_offsets, backend=backend,
+                     chunk_bytes=chunk_bytes)
+
+
+def _positive_int(name: str, value) -> int:
+    if isinstance(value, bool):
+        raise InputError(f"{name}: expected an integer >= 1, got {value!r}")
+    try:
+        value = operator.index(value)
+    except TypeError:
+        raise InputError(f"{name}: expected an integer >= 1, got {value!r}") from None
+    if value < 1:
+        raise InputError(f"{name}: expected an integer >= 1, got {value!r}")
+    return value
+
+
+def knn_named(
+    query: torch.Tensor,
+    reference: torch.Tensor,
+    k: int,
+    *,
+    query_offsets: torch.Tensor | None = None,
+    reference_offsets: torch.Tensor | None = None,
+    backend: str = "auto",
+    chunk_bytes: int | None = None,
+    names: tuple[str, str, str, str] = ("query", "reference", "query_offsets",
+                                        "reference_offsets"),
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``knn`` whose error messages call the four inputs by the caller's ``names``."""
+    q_name, r_name, qo_name, ro_name = names
+    _check_points(q_name, query)
+    _check_points(r_name, reference)
     if query.device != reference.device:
-        raise InputError(f"reference: expected device {query.device}, got {reference.device}")
-    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-        raise InputError(f"k: expected an integer >= 1, got {k!r}")
+        raise InputError(f"{r_name}: expected device {query.device}, got {reference.device}")
+    k = _positive_int("k", k)
+    if chunk_bytes is not None:
+        chunk_bytes = _positive_int("chunk_bytes", chunk_bytes)
     if (query_offsets is None) != (reference_offsets is None):
-        raise InputError("query_offsets/reference_offsets: give both or neither")
+        raise InputError(f"{qo_name}/{ro_name}: give both or neither")
     device = query.device
-    q_offsets = _check_offsets("query_offsets", query_offsets, query.shape[0], device)
-    r_offsets = _check_offsets("reference_offsets", reference_offsets, reference.shape[0],
-                               device)
+    q_offsets = _check_offsets(qo_name, query_offsets, query.shape[0], device)
+    r_offsets = _check_offsets(ro_name, reference_offsets, reference.shape[0], device)
     if q_offsets.numel() != r_offsets.numel():
-        raise InputError(f"query_offsets/reference_offsets: scene counts differ "
+        raise InputError(f"{qo_name}/{ro_name}: scene counts differ "
                          f"({q_offsets.numel() - 1} vs {r_offsets.numel() - 1})")
     name = choose_backend(device, backend)
     dtype = torch.promote_types(query.dtype, reference.dtype)
