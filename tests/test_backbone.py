@@ -200,3 +200,14 @@ def test_bad_config_raises_input_error():
         build_backbone(BackboneConfig(name="resnet18", frozen_stages=7))
     with pytest.raises(InputError, match="norm"):
         build_backbone(BackboneConfig(name="resnet18", norm="gn"))
+
+
+@pytest.mark.parametrize("name", ["resnet18", "mobilenet_v2", "swin"])
+def test_bad_images_and_bad_hook_outputs_raise_input_error(name):
+    model = small_backbone(name).eval()
+    with pytest.raises(InputError, match="backbone input"):
+        model(torch.randn(1, 4, 32, 32))
+    with pytest.raises(InputError, match="backbone input"):
+        model(torch.zeros(1, 3, 32, 32, dtype=torch.uint8))
+    with pytest.raises(InputError, match=r"stage_hook\('res3'\)"):
+        model(torch.randn(1, 3, 32, 32), stage_hook=lambda stage, feat: feat[:, :1])

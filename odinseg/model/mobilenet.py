@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from odinseg.model.resnet import StageHook, make_norm
+from odinseg.model.resnet import StageHook, apply_stage_hook, check_images, make_norm
 
 # (expand ratio t, output channels c, repeats n, first stride s), torchvision's table
 INVERTED_RESIDUAL_SETTING: tuple[tuple[int, int, int, int], ...] = (
@@ -130,6 +130,7 @@ class MobileNetV2(nn.Module):
     def forward(
         self, x: torch.Tensor, stage_hook: StageHook | None = None
     ) -> dict[str, torch.Tensor]:
+        check_images(x)
         x = self.features[0](x)
         features: dict[str, torch.Tensor] = {}
         start = 1
@@ -138,7 +139,7 @@ class MobileNetV2(nn.Module):
                 x = self.features[index](x)
             start = end + 1
             if stage_hook is not None and name != "res2":
-                x = stage_hook(name, x)
+                x = apply_stage_hook(stage_hook, name, x)
             features[name] = x
         return features
 

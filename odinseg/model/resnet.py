@@ -26,6 +26,22 @@ RESNET_SPECS: dict[int, tuple[str, tuple[int, int, int, int]]] = {
 StageHook = Callable[[str, torch.Tensor], torch.Tensor]
 
 
+def check_images(x: torch.Tensor) -> None:
+    """Backbone input: a float [B,3,H,W] batch (ImageNet-normalised RGB)."""
+    if not isinstance(x, torch.Tensor) or x.dim() != 4 or x.shape[1] != 3 or not x.is_floating_point():
+        got = f"{x.dtype} {list(x.shape)}" if isinstance(x, torch.Tensor) else type(x).__name__
+        raise InputError(f"backbone input: expected a float [B,3,H,W] tensor, got {got}")
+
+
+def apply_stage_hook(stage_hook: StageHook, name: str, feat: torch.Tensor) -> torch.Tensor:
+    """Run the hook on one stage output; it must return a tensor of the same shape."""
+    out = stage_hook(name, feat)
+    if not isinstance(out, torch.Tensor) or out.shape != feat.shape:
+        got = list(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+        raise InputError(f"stage_hook({name!r}): expected a tensor of shape {list(feat.shape)}, got {got}")
+    return out
+
+
 class FrozenBatchNorm2d(nn.Module):
     """BatchNorm2d with fixed statistics and affine parameters (buffers, not parameters).
 
@@ -171,11 +187,12 @@ class ResNet(nn.Module):
     def forward(
         self, x: torch.Tensor, stage_hook: StageHook | None = None
     ) -> dict[str, torch.Tensor]:
+        check_images(x)
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         features: dict[str, torch.Tensor] = {}
         for name, stage in zip(("res2", "res3", "res4", "res5"), self.stage_modules()):
             x = stage(x)
             if stage_hook is not None and name != "res2":
-                x = stage_hook(name, x)
+                x = apply_stage_hook(stage_hook, name, x)
             features[name] = x
         return features

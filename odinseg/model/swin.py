@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from odinseg.model.resnet import StageHook
+from odinseg.model.resnet import StageHook, apply_stage_hook, check_images
 
 # preset name -> (embed_dim, depths, num_heads, window_size, default drop_path_rate)
 SWIN_SPECS: dict[str, tuple[int, tuple[int, ...], tuple[int, ...], int, float]] = {
@@ -260,13 +260,14 @@ class SwinTransformer(nn.Module):
     def forward(
         self, x: torch.Tensor, stage_hook: StageHook | None = None
     ) -> dict[str, torch.Tensor]:
+        check_images(x)
         x = self.patch_embed(x)  # [B,h,w,C]
         features: dict[str, torch.Tensor] = {}
         for index, stage in enumerate(self.layers):
             name = f"res{index + 2}"
             x = stage.forward_blocks(x)
             if stage_hook is not None and name != "res2":
-                x = stage_hook(name, x.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+                x = apply_stage_hook(stage_hook, name, x.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
             norm = getattr(self, f"norm{index}")
             features[name] = norm(x).permute(0, 3, 1, 2).contiguous()
             if stage.downsample is not None:
