@@ -693,3 +693,45 @@ def test_official_odin_swin_backbone_fusion_keys():
                                source["backbone.layers.3.cross_view_attn.cross_view_attention_layers.0.multihead_attn.in_proj_bias"])
     torch.testing.assert_close(state["backbone.layers.2.blocks.1.attn.qkv.weight"],
                                source["backbone.layers.2.blocks.1.attn.qkv.weight"])
+
+
+def test_odin_class_rows_follow_its_learning_maps():
+    from odinseg.data.classes import scannet20, scannet200
+    from odinseg.model.convert import odin_class_rows
+
+    ours20 = scannet20()
+    rows = odin_class_rows(ours20.ids, "scannet20")
+    # ODIN's LEARNING_MAP20: cabinet (3) -> label 1, ..., otherfurniture (39) -> 18, wall -> 19, floor -> 20
+    odin_labels = {3: 1, 4: 2, 5: 3, 6: 4, 7: 5, 8: 6, 9: 7, 10: 8, 11: 9, 12: 10, 14: 11, 16: 12,
+                   24: 13, 28: 14, 33: 15, 34: 16, 36: 17, 39: 18, 1: 19, 2: 20}
+    assert rows == [odin_labels[i] - 1 for i in ours20.ids]
+    ours200 = scannet200()
+    rows200 = odin_class_rows(ours200.ids, "scannet200")
+    by_id = dict(zip(ours200.ids, rows200))
+    # ODIN's SCANNET200_LEARNING_MAP: chair -> 1, table -> 2, door -> 3, wall -> 199, floor -> 200
+    assert (by_id[2], by_id[4], by_id[5], by_id[1], by_id[3]) == (0, 1, 2, 198, 199)
+    assert by_id[1191] == 197 and sorted(rows200) == list(range(200))
+    with pytest.raises(InputError, match="not in ODIN"):
+        odin_class_rows([1, 13], "scannet20")
+    with pytest.raises(InputError, match="expected"):
+        odin_class_rows([1], "coco")
+
+
+def test_class_rows_reorder_the_class_head_and_keep_no_object_last():
+    from odinseg.data.classes import scannet20
+    from odinseg.model.convert import convert_odin, odin_class_rows
+
+    model = odin_tiny_model()
+    source = official_odin_resnet18_state(model)
+    head_w = source["sem_seg_head.predictor.class_embed.weight"]
+    head_b = source["sem_seg_head.predictor.class_embed.bias"]
+    rows = odin_class_rows(scannet20().ids, "scannet20")
+    state, report = convert_odin(source, model, class_rows=rows)
+    assert report.complete
+    ours_w = state["mask_decoder.class_head.class_embed.weight"]
+    torch.testing.assert_close(ours_w[0], head_w[18])  # our wall = ODIN's label 19
+    torch.testing.assert_close(ours_w[2], head_w[0])  # our cabinet = ODIN's label 1
+    torch.testing.assert_close(ours_w[20], head_w[20])  # no-object stays last
+    torch.testing.assert_close(state["mask_decoder.class_head.class_embed.bias"][1], head_b[19])
+    with pytest.raises(InputError, match="class_rows"):
+        convert_odin(source, model, class_rows=[0, 25])

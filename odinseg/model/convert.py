@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import pickle
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -478,20 +478,69 @@ class ModelPrefixes:
 
 
 MASK2FORMER_DROPPED = ("criterion.", "pixel_mean", "pixel_std")
+CLASS_HEAD_KEYS = ("sem_seg_head.predictor.class_embed.weight", "sem_seg_head.predictor.class_embed.bias")
+
+# ODIN's class-head row order (its learning maps in odin/global_vars.py): row r = label r + 1.
+# ScanNet-20: wall and floor come last; ScanNet-200: chair first, wall and floor last.
+_ODIN_SCANNET20_ORDER = (3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33, 34, 36, 39, 1, 2)
+
+
+def odin_class_rows(class_ids: Sequence[int], benchmark: str) -> list[int]:
+    """Row of an official ODIN checkpoint's class head for each of our class ids, in our order.
+
+    benchmark: "scannet20" (NYU40 ids) or "scannet200" (ScanNet-200 raw ids, the 200 valid
+    ones). Pass the result as ``class_rows`` to :func:`convert_odin`.
+    """
+    if benchmark == "scannet20":
+        order = _ODIN_SCANNET20_ORDER
+    elif benchmark == "scannet200":
+        ids = sorted(class_ids)
+        if len(ids) != 200 or ids[:3] != [1, 2, 3]:
+            raise InputError("odin class rows: expected the 200 ScanNet-200 class ids")
+        order = (ids[1], *ids[3:], ids[0], ids[2])  # chair, table ... , wall, floor
+    else:
+        raise InputError(f"odin class rows: expected 'scannet20' or 'scannet200', got {benchmark!r}")
+    unknown = [i for i in class_ids if i not in order]
+    if unknown:
+        raise InputError(f"odin class rows: class ids {unknown[:5]} are not in ODIN's {benchmark} head")
+    return [order.index(i) for i in class_ids]
+
+
+def select_class_rows(
+    source: Mapping[str, torch.Tensor], rows: Sequence[int] | None
+) -> dict[str, torch.Tensor]:
+    """Reorder / subset the class head of a Mask2Former or ODIN checkpoint: our class i takes
+    source row ``rows[i]``; the last (no-object) row stays last."""
+    source = dict(source)
+    if rows is None:
+        return source
+    for key in CLASS_HEAD_KEYS:
+        if key not in source:
+            raise InputError(f"weights: class_rows given but the checkpoint has no {key}")
+        head = torch.as_tensor(source[key])
+        num_classes = head.shape[0] - 1
+        bad = [r for r in rows if not 0 <= r < num_classes]
+        if bad:
+            raise InputError(f"class_rows: rows {bad[:5]} outside the checkpoint's {num_classes} classes")
+        source[key] = head[[*rows, num_classes]]
+    return source
 
 
 def convert_mask2former(
     source: Mapping[str, torch.Tensor], target: nn.Module | Mapping[str, torch.Tensor],
     *, backbone: nn.Module | None = None, prefixes: ModelPrefixes | None = None,
+    class_rows: Sequence[int] | None = None,
 ) -> tuple[dict[str, torch.Tensor], ConversionReport]:
     """Mask2Former COCO instance checkpoint (R50: detectron2 ResNet; Swin-B: D2Swin) -> our
     model: backbone + pixel decoder + mask decoder with its class head.
 
     ``target`` is our whole model (or its state dict, then pass ``backbone`` to pick the
     backbone layout). Our parts without a Mask2Former counterpart (the 3D layers, a 1x1
-    output conv) are reported missing; a class head of another class count is mismatched.
+    output conv) are reported missing; a class head of another class count is mismatched
+    unless ``class_rows`` picks, for each of our classes, its row in the checkpoint's head.
     """
     prefixes = prefixes or ModelPrefixes()
+    source = select_class_rows(source, class_rows)
     if backbone is None:
         if not isinstance(target, nn.Module):
             raise InputError("convert_mask2former: pass backbone= when target is a state dict")
@@ -555,6 +604,7 @@ def _odin_backbone_fusion(key: str) -> tuple[str, str, str] | None:
 def convert_odin(
     source: Mapping[str, torch.Tensor], target: nn.Module | Mapping[str, torch.Tensor],
     *, backbone: nn.Module | None = None, prefixes: ModelPrefixes | None = None,
+    class_rows: Sequence[int] | None = None,
 ) -> tuple[dict[str, torch.Tensor], ConversionReport]:
     """Official ODIN checkpoint (ResNet or Swin) -> our ODIN model, 3D layers included.
 
@@ -562,8 +612,11 @@ def convert_odin(
     res_to_trans,trans_to_res}.res{3,4,5}``; Swin: ``backbone.layers.{1,2,3}.*``) and its
     decoder fusion in the pixel decoder (``cross_view_attn.{0,1,2}`` for strides 32, 16, 8);
     here they go to ``backbone_fusion`` / ``decoder_fusion``. The rest is as for Mask2Former.
+    ODIN orders its classes its own way: pass ``class_rows=odin_class_rows(classes.ids,
+    benchmark)`` so that our class i reads the right row of its class head.
     """
     prefixes = prefixes or ModelPrefixes()
+    source = select_class_rows(source, class_rows)
     if backbone is None:
         if not isinstance(target, nn.Module):
             raise InputError("convert_odin: pass backbone= when target is a state dict")
