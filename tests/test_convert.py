@@ -735,3 +735,58 @@ def test_class_rows_reorder_the_class_head_and_keep_no_object_last():
     torch.testing.assert_close(state["mask_decoder.class_head.class_embed.bias"][1], head_b[19])
     with pytest.raises(InputError, match="class_rows"):
         convert_odin(source, model, class_rows=[0, 25])
+
+
+def run_convert_cli(*argv: str) -> int:
+    import argparse
+
+    from odinseg.model import convert_cli
+
+    parser = argparse.ArgumentParser()
+    convert_cli.add_arguments(parser)
+    return convert_cli.run(parser.parse_args(list(argv)))
+
+
+def test_convert_cli_writes_a_loadable_checkpoint(tmp_path, capsys):
+    from safetensors.torch import load_file
+
+    from odinseg.config import load_config
+    from odinseg.model.odin import ODINConfig
+
+    model = odin_tiny_model()
+    source = official_odin_resnet18_state(model)
+    torch.save({"model": source, "iteration": 1000}, tmp_path / "odin.pth")
+    out = tmp_path / "ckpt"
+    assert run_convert_cli(str(tmp_path / "odin.pth"), str(out), "--format", "odin", "--preset", "odin_tiny") == 0
+    assert "missing: 0" in capsys.readouterr().out
+    weights = load_file(str(out / "model.safetensors"))
+    assert set(weights) == set(model.state_dict())
+    torch.testing.assert_close(weights["backbone_fusion.res4.cross_view_attn.layers.1.attn.in_proj_weight"],
+                               source["backbone.cross_view_attn.res4.cross_view_attention_layers.1.multihead_attn.in_proj_weight"])
+    torch.testing.assert_close(weights["mask_decoder.class_head.class_embed.bias"][0],
+                               source["sem_seg_head.predictor.class_embed.bias"][18])  # wall
+    assert load_config(out / "config.yaml", ODINConfig).backbone.name == "resnet18"
+
+
+def test_convert_cli_refuses_partial_weights_unless_allowed(tmp_path):
+    tv = torchvision_resnet_state(18)
+    torch.save(tv, tmp_path / "r18.pth")
+    with pytest.raises(InputError, match="--format mask2former right"):
+        run_convert_cli(str(tmp_path / "r18.pth"), str(tmp_path / "x"), "--format", "mask2former",
+                        "--preset", "odin_tiny")
+    backbone_only = {"backbone." + k: torch.from_numpy(v) for k, v in official_torchvision_to_d2(tv).items()}
+    torch.save({"model": backbone_only}, tmp_path / "m2f_backbone.pth")
+    with pytest.raises(InputError, match="allow-missing"):
+        run_convert_cli(str(tmp_path / "m2f_backbone.pth"), str(tmp_path / "x"), "--format", "mask2former",
+                        "--preset", "odin_tiny")
+    partial = tmp_path / "partial"
+    assert run_convert_cli(str(tmp_path / "m2f_backbone.pth"), str(partial), "--format", "mask2former",
+                           "--preset", "odin_tiny", "--allow-missing") == 0
+    from safetensors.torch import load_file
+
+    torch.testing.assert_close(load_file(str(partial / "model.safetensors"))["backbone.layer1.0.conv1.weight"],
+                               tv["layer1.0.conv1.weight"])
+    out = tmp_path / "r18.safetensors"
+    assert run_convert_cli(str(tmp_path / "r18.pth"), str(out), "--format", "backbone", "--preset", "odin_tiny") == 0
+    model = build_backbone(BackboneConfig(name="resnet18", weights=str(out)))
+    torch.testing.assert_close(model.layer2[0].downsample[1].running_var, tv["layer2.0.downsample.1.running_var"])
