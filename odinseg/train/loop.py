@@ -311,11 +311,19 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
     device = context.device
     classes = class_list(cfg.data.classes)
 
+    train_folders = list_scenes(cfg.data.root, cfg.data.train_split)
+    val_folders = _validation_folders(cfg) if loop.validate else []
+    datasets: dict[str, Any] = {}
+    if cfg.data.prob_3d > 0:
+        datasets["3d"] = SceneDataset(train_folders, classes, cfg.data, cfg.augment)
+    if cfg.data.prob_3d < 1:
+        datasets["2d"] = ImageDataset(train_folders, classes, cfg.data, cfg.augment)
+
     existing = ckpt.latest_checkpoint(run_dir)
     if existing is not None and not resume:
         raise InputError(f"run folder {run_dir}: already has checkpoints ({existing.name}); "
                          "pass --resume to continue it or choose a new --out")
-    seed_everything(derive_seed(loop.seed, context.rank))
+    seed_everything(derive_seed(loop.seed))  # the same initial weights on every rank
     model, model_config = build_model(cfg, classes)
     cfg = resolved(cfg, model_config) if dataclass_like(model_config) else cfg
     model.to(device)
@@ -339,6 +347,9 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
             set_rng_state(loaded.tensors["rng"], loaded.state["rng"])
         step = loaded.step
         consumed = dict(loaded.state["consumed"])
+        changed = _changed_keys(loaded.state.get("config", {}), config_to_dict(cfg))
+        if changed:
+            log.warning("resuming with a changed config: %s", ", ".join(changed[:10]))
     if context.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
         ckpt.remove_partial(run_dir)
@@ -353,18 +364,14 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
                              world_size=context.world_size)
 
     loaders: dict[str, Any] = {}
-    if cfg.data.prob_3d > 0:
-        dataset = SceneDataset(list_scenes(cfg.data.root, cfg.data.train_split), classes, cfg.data, cfg.augment)
-        sampler = GlobalBatchSampler(len(dataset), cfg.data.batch_size, seed=derive_seed(loop.seed, _SAMPLER_3D),
-                                     rank=context.rank, world_size=context.world_size, start=consumed["3d"],
-                                     camera_drop=(cfg.data.camera_drop_prob, cfg.data.num_frames))
-        loaders["3d"] = _loader(dataset, sampler, cfg.data.num_workers, loop.seed)
-    if cfg.data.prob_3d < 1:
-        dataset = ImageDataset(list_scenes(cfg.data.root, cfg.data.train_split), classes, cfg.data, cfg.augment)
-        sampler = GlobalBatchSampler(len(dataset), cfg.data.batch_size_2d, seed=derive_seed(loop.seed, _SAMPLER_2D),
-                                     rank=context.rank, world_size=context.world_size, start=consumed["2d"])
-        loaders["2d"] = _loader(dataset, sampler, cfg.data.num_workers, loop.seed)
-    val_folders = _validation_folders(cfg) if loop.validate else []
+    for mode, dataset in datasets.items():
+        batch_size = cfg.data.batch_size if mode == "3d" else cfg.data.batch_size_2d
+        camera_drop = (cfg.data.camera_drop_prob, cfg.data.num_frames) if mode == "3d" else (0.0, 0)
+        sampler = GlobalBatchSampler(len(dataset), batch_size,
+                                     seed=derive_seed(loop.seed, _SAMPLER_3D if mode == "3d" else _SAMPLER_2D),
+                                     rank=context.rank, world_size=context.world_size, start=consumed[mode],
+                                     camera_drop=camera_drop)
+        loaders[mode] = _loader(dataset, sampler, cfg.data.num_workers, loop.seed)
 
     def save(at_step: int) -> Path | None:
         path = None
@@ -453,6 +460,14 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
         plot_curves(metrics.path, run_dir / "curves.png")
     metrics.close()
     return TrainResult(run_dir=run_dir, step=step, last_checkpoint=last_checkpoint, metrics=last_val)
+
+
+def _changed_keys(old: Any, new: Any, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two config dicts."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        keys = sorted(set(old) | set(new))
+        return [k for key in keys for k in _changed_keys(old.get(key), new.get(key), f"{prefix}{key}.")]
+    return [] if old == new else [prefix.rstrip(".")]
 
 
 def checkpoint_step(path: Path) -> int:

@@ -1,0 +1,76 @@
+"""The training loop with a stand-in model: run folder, logging, checkpoints, modes, CLI errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from _train_fixtures import build_stand_in, write_dataset
+
+from odinseg.cli import main
+from odinseg.config import load_config
+from odinseg.errors import InputError
+from odinseg.train.experiment import ExperimentConfig, load_experiment
+from odinseg.train.loop import train
+
+BASE = ["data.num_frames=3", "data.batch_size=2", "data.num_workers=0", "augment.crop_size=32",
+        "train.log_every=1", "train.tensorboard=false", "loss.num_points=200", "data.batch_size_2d=2"]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return write_dataset(tmp_path_factory.mktemp("data"), num_train=2, num_val=1, hw=(24, 32))
+
+
+def test_run_folder_logs_checkpoints_and_validation(data, tmp_path):
+    config = load_experiment(None, [f"data.root={data}", "train.max_steps=3", "train.checkpoint_every=2",
+                                    "train.keep_checkpoints=1", *BASE])
+    run = tmp_path / "run"
+    result = train(config, run, build_model=build_stand_in, show_progress=False)
+    assert result.step == 3 and result.last_checkpoint == run / "checkpoints" / "step_3"
+    assert [p.name for p in (run / "checkpoints").iterdir()] == ["step_3"]  # keep last 1
+    saved = load_config(run / "config.yaml", ExperimentConfig)
+    assert saved.train.max_steps == 3 and saved.data.root == str(data)
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    train_records = [r for r in records if "loss" in r]
+    assert [r["step"] for r in train_records] == [1, 2, 3]
+    assert all(r["mode"] == "3d" and r["lr"] > 0 and r["samples_per_s"] > 0 for r in train_records)
+    assert {"loss_ce", "loss_mask", "loss_dice", "grad_norm", "num_masks"} <= set(train_records[0])
+    val = [r for r in records if "val/mAP" in r]
+    assert len(val) == 1 and set(result.metrics) == {"val/mAP", "val/AP50", "val/AP25", "val/mIoU"}
+    assert (run / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    with pytest.raises(InputError, match="already has checkpoints"):
+        train(config, run, build_model=build_stand_in, show_progress=False)
+    again = train(config, run, resume=True, build_model=build_stand_in, show_progress=False)
+    assert again.step == 3  # nothing left to do
+
+
+def test_joint_2d_and_3d_batches(data, tmp_path):
+    config = load_experiment(None, [f"data.root={data}", "train.max_steps=6", "data.prob_3d=0.5",
+                                    "train.validate=false", "train.checkpoint_every=0", "train.grad_accum=2",
+                                    *BASE])
+    train(config, tmp_path / "run", build_model=build_stand_in, show_progress=False)
+    records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert {r["mode"] for r in records} == {"2d", "3d"}
+    state = json.loads((tmp_path / "run" / "checkpoints" / "step_6" / "state.json").read_text())
+    modes = [r["mode"] for r in records]
+    # grad_accum 2: two batches of the step's modality per step
+    assert state["consumed"] == {"3d": 2 * modes.count("3d"), "2d": 2 * modes.count("2d")}
+
+
+def test_cli_errors_are_one_line(data, tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("optim:\n  learning_rate: 1.0\n")
+    assert main(["train", "--config", str(bad), "--data", str(data), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("odinseg train: error:") and "unknown config key 'optim.learning_rate'" in err
+    assert "\n" not in err
+    good = tmp_path / "good.yaml"
+    good.write_text("train:\n  max_steps: 1\n")
+    assert main(["train", "--config", str(good), "--out", str(tmp_path / "r"), "data.batch_size=two"]) == 2
+    assert "config key 'data.batch_size': expected int, got 'two'" in capsys.readouterr().err
+    assert main(["train", "--config", str(good), "--out", str(tmp_path / "r")]) == 2
+    assert "data root: not set" in capsys.readouterr().err
+    assert main(["train", "--config", str(good), "--out", str(tmp_path / "r"), "--data", str(tmp_path / "nope")]) == 2
+    assert "not a folder" in capsys.readouterr().err
