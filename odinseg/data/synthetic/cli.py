@@ -1,0 +1,84 @@
+"""``odinseg synth``: write a labelled synthetic dataset in the ScanNet layout."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "write a labelled synthetic RGB-D dataset (procedural rooms) in ScanNet layout"
+
+_SENSOR_FLAGS = (
+    ("--no-depth-noise", "depth noise growing with distance", ("depth_noise", 0.0)),
+    ("--no-depth-holes", "missing depth (grazing angles, depth edges, dropouts, range)",
+     ("grazing_angle_deg", 90.0), ("edge_dropout", 0.0), ("dropout", 0.0), ("depth_range", None)),
+    ("--no-color-noise", "per-pixel colour noise", ("color_noise", 0.0)),
+    ("--no-exposure", "per-frame exposure and white-balance changes",
+     ("exposure_jitter", 0.0), ("white_balance_jitter", 0.0)),
+    ("--no-pose-noise", "per-frame error in the written poses", ("pose_noise_m", 0.0), ("pose_noise_deg", 0.0)),
+    ("--no-pose-drift", "drift accumulating along the written poses",
+     ("pose_drift_m", 0.0), ("pose_drift_deg", 0.0)),
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    parser.add_argument("--scenes", type=int, default=1, metavar="N", help="number of scenes (default 1)")
+    parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
+    parser.add_argument("--frames", type=int, default=60, metavar="F", help="views per scene (default 60)")
+    parser.add_argument("--frame-stride", type=int, default=1, metavar="S",
+                        help="the path is walked in F*S steps and every S-th is written "
+                             "(frame numbers 0, S, 2S, ...; default 1)")
+    parser.add_argument("--height", type=int, default=240, metavar="H", help="image height (default 240)")
+    parser.add_argument("--width", type=int, default=320, metavar="W", help="image width (default 320)")
+    parser.add_argument("--workers", type=int, default=1, metavar="K",
+                        help="scenes generated in parallel processes (default 1)")
+    parser.add_argument("--spacing", type=float, default=0.02, metavar="M",
+                        help="target point cloud spacing in metres (default 0.02)")
+    parser.add_argument("--room-size", type=float, nargs=2, default=(3.0, 8.0), metavar=("MIN", "MAX"),
+                        help="room side lengths in metres (default 3 8)")
+    parser.add_argument("--objects", type=int, nargs=2, default=(8, 25), metavar=("MIN", "MAX"),
+                        help="labelled objects per room besides walls and floor (default 8 25)")
+    parser.add_argument("--val-fraction", type=float, default=0.2,
+                        help="share of scenes (the last ones) in splits/val.txt (default 0.2)")
+    parser.add_argument("--color-format", choices=("png", "jpg"), default="png",
+                        help="colour image format (default png, lossless)")
+    parser.add_argument("--ceiling", action="store_true", help="close the rooms with a ceiling (void label)")
+    parser.add_argument("--no-clutter", action="store_true", help="no unlabelled small things on surfaces")
+    parser.add_argument("--clean", action="store_true", help="perfect sensor: every effect below off")
+    for flag, what, *_ in _SENSOR_FLAGS:
+        parser.add_argument(flag, action="store_true", help=f"turn off {what}")
+    parser.add_argument("--stats", action="store_true",
+                        help="also write DIR/synth_stats.json with each scene's calibration numbers")
+    parser.add_argument("--overwrite", action="store_true", help="replace scene folders that exist")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def config_from_args(args: argparse.Namespace):
+    """The SynthConfig the command-line arguments describe (validated)."""
+    from odinseg.data.synthetic import LayoutConfig, SensorConfig, SynthConfig
+
+    sensor = SensorConfig.clean() if args.clean else SensorConfig()
+    for flag, _, *settings in _SENSOR_FLAGS:
+        if getattr(args, flag.lstrip("-").replace("-", "_")):
+            for name, value in settings:
+                setattr(sensor, name, value)
+    layout = LayoutConfig(room_size=tuple(args.room_size), min_objects=args.objects[0],
+                          max_objects=args.objects[1], ceiling=args.ceiling, clutter=not args.no_clutter)
+    config = SynthConfig(num_frames=args.frames, height=args.height, width=args.width,
+                         frame_stride=args.frame_stride, point_spacing=args.spacing,
+                         layout=layout, sensor=sensor)
+    config.validate()
+    return config
+
+
+def run(args: argparse.Namespace) -> int:
+    import logging
+
+    from odinseg.data.synthetic.dataset import write_dataset
+
+    logging.basicConfig(level=logging.WARNING)
+    config = config_from_args(args)
+    out = write_dataset(args.out, args.scenes, args.seed, config, workers=args.workers,
+                        color_format=args.color_format, val_fraction=args.val_fraction,
+                        stats=args.stats, overwrite=args.overwrite, progress=not args.no_progress)
+    print(f"wrote {args.scenes} scene(s) to {out}")
+    return 0

@@ -1,0 +1,158 @@
+"""One synthetic scene end to end: layout -> trajectory -> rendered sensor views + target cloud.
+
+Scene ``index`` of a dataset with seed ``seed`` depends on (seed, index) only: its random
+streams are children of ``SeedSequence([seed, index])``, one per stage, so switching a sensor
+effect off changes nothing else (same room, path, cloud and segments).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from odinseg.data.synthetic.layout import Layout, LayoutConfig, generate_layout
+from odinseg.data.synthetic.pointcloud import build_point_cloud
+from odinseg.data.synthetic.render import render_view
+from odinseg.data.synthetic.sensor import (
+    SensorConfig,
+    frame_gains,
+    perturb_poses,
+    sensor_color,
+    sensor_depth,
+)
+from odinseg.data.synthetic.trajectory import TrajectoryConfig, handheld_trajectory
+from odinseg.errors import InputError
+from odinseg.geometry.superpoints import SuperpointConfig, segment_points
+
+# ScanNet's colour intrinsics at 640x480 (about 58 degrees horizontal field of view).
+SCANNET_FOCAL = 577.870605
+SCANNET_SIZE = (480, 640)
+
+
+@dataclass
+class SynthConfig:
+    """Everything that defines a synthetic dataset besides its seed."""
+
+    num_frames: int = 60
+    height: int = 240
+    width: int = 320
+    frame_stride: int = 1
+    point_spacing: float = 0.02
+    align_segments: bool = True
+    layout: LayoutConfig = field(default_factory=LayoutConfig)
+    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    superpoints: SuperpointConfig = field(default_factory=SuperpointConfig)
+
+    def validate(self) -> None:
+        """Raise InputError naming the first bad setting."""
+        if int(self.num_frames) < 1:
+            raise InputError(f"frames: expected at least 1 frame, got {self.num_frames}")
+        if int(self.height) < 8 or int(self.width) < 8:
+            raise InputError(f"image size: expected height and width >= 8 pixels, got "
+                             f"{self.height}x{self.width}")
+        if int(self.frame_stride) < 1:
+            raise InputError(f"frame stride: expected >= 1, got {self.frame_stride}")
+        if not 0.005 <= float(self.point_spacing) <= 0.2:
+            raise InputError(f"point spacing: expected 0.005-0.2 m, got {self.point_spacing}")
+        lo, hi = self.layout.room_size
+        if not 2.0 <= lo <= hi <= 30.0:
+            raise InputError(f"room size: expected 2 <= min <= max <= 30 m, got {lo}-{hi}")
+        if not 0 < self.layout.min_objects <= self.layout.max_objects:
+            raise InputError(f"objects: expected 0 < min <= max, got {self.layout.min_objects}-"
+                             f"{self.layout.max_objects}")
+
+
+def scannet_intrinsics(height: int, width: int) -> np.ndarray:
+    """ScanNet's pinhole K scaled to (height, width), pixel centres at integers [3,3]."""
+    sy, sx = height / SCANNET_SIZE[0], width / SCANNET_SIZE[1]
+    return np.array([[SCANNET_FOCAL * sx, 0.0, (319.5 + 0.5) * sx - 0.5],
+                     [0.0, SCANNET_FOCAL * sy, (239.5 + 0.5) * sy - 0.5],
+                     [0.0, 0.0, 1.0]])
+
+
+def scene_name(index: int) -> str:
+    return f"scene{index:04d}_00"
+
+
+@dataclass
+class GeneratedScene:
+    """A generated scene plus what only the generator knows: the layout, the true poses
+    (the scene's poses carry the sensor's pose error) and the raw FH segments (before the
+    split along instance boundaries)."""
+
+    scene: object  # odinseg.data.Scene
+    layout: Layout
+    true_poses: np.ndarray
+    raw_segments: np.ndarray
+
+
+def generate(index: int, seed: int, config: SynthConfig | None = None, progress=None) -> GeneratedScene:
+    """Generate scene ``index`` of the dataset with ``seed``; ``progress(n)`` is called per frame."""
+    import torch
+
+    from odinseg.data.classes import scannet20
+    from odinseg.data.scene import Scene
+
+    config = config or SynthConfig()
+    config.validate()
+    streams = np.random.SeedSequence([int(seed), int(index)]).spawn(6)
+    rng_layout, rng_path, rng_cloud, rng_color, rng_depth, rng_pose = (
+        np.random.default_rng(s) for s in streams)
+    layout = generate_layout(rng_layout, config.layout)
+    stride = int(config.frame_stride)
+    num_poses = int(config.num_frames) * stride
+    true_all = handheld_trajectory(layout, num_poses, rng_path, config.trajectory)
+    written_all = perturb_poses(true_all, rng_pose, config.sensor)
+    frame_ids = list(range(0, num_poses, stride))
+    true_poses, written = true_all[frame_ids], written_all[frame_ids]
+    height, width = int(config.height), int(config.width)
+    K = scannet_intrinsics(height, width)
+    exposure, balance = frame_gains(rng_color, len(frame_ids), config.sensor)
+    rgb = np.zeros((len(frame_ids), height, width, 3), np.uint8)
+    depth = np.zeros((len(frame_ids), height, width), np.float32)
+    semantic = np.zeros((len(frame_ids), height, width), np.int64)
+    instance = np.zeros((len(frame_ids), height, width), np.int64)
+    for v, pose in enumerate(true_poses):
+        view = render_view(layout, K, pose, height, width)
+        rgb[v] = sensor_color(view.radiance, float(exposure[v]), balance[v], config.sensor.color_noise,
+                              rng_color)
+        depth[v] = sensor_depth(view.depth, view.incidence, rng_depth, config.sensor)
+        semantic[v], instance[v] = view.semantic, view.instance
+        if progress is not None:
+            progress(1)
+    cloud = build_point_cloud(layout, float(config.point_spacing), rng_cloud)
+    sp = config.superpoints
+    raw = segment_points(cloud["points"], cloud["normals"], cloud["colors"], k_thresh=sp.k_thresh,
+                         min_size=sp.min_size, num_neighbors=sp.num_neighbors,
+                         max_edge_length=sp.max_edge_length, color_weight=sp.color_weight)
+    segments = split_segments(raw, cloud["instance"]) if config.align_segments else raw
+    scene = Scene(
+        rgb=torch.from_numpy(rgb).permute(0, 3, 1, 2).contiguous(),
+        depth=torch.from_numpy(depth),
+        intrinsics=torch.from_numpy(np.repeat(K[None], len(frame_ids), 0).astype(np.float32)),
+        cam_to_world=torch.from_numpy(written.astype(np.float32)),
+        semantic=torch.from_numpy(semantic), instance=torch.from_numpy(instance),
+        points=torch.from_numpy(cloud["points"]), colors=torch.from_numpy(cloud["colors"]),
+        normals=torch.from_numpy(cloud["normals"]), segments=torch.from_numpy(segments),
+        semantic_points=torch.from_numpy(cloud["semantic"]),
+        instance_points=torch.from_numpy(cloud["instance"]),
+        scene_id=scene_name(index), classes=scannet20(), frame_ids=frame_ids,
+    )
+    return GeneratedScene(scene, layout, true_poses, raw)
+
+
+def generate_scene(index: int, seed: int, config: SynthConfig | None = None):
+    """Scene ``index`` of the synthetic dataset with ``seed`` as an ``odinseg.data.Scene``."""
+    return generate(index, seed, config).scene
+
+
+def split_segments(segments: np.ndarray, instance: np.ndarray) -> np.ndarray:
+    """Split every segment along instance boundaries (as ScanNet's annotation is segment-
+    aligned): new ids 0..S'-1 in order of each piece's first point."""
+    key = segments.astype(np.int64) * (int(instance.max()) + 1) + instance
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    rank = np.empty(first.shape[0], dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(first.shape[0])
+    return rank[inverse]

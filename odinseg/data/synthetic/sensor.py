@@ -1,0 +1,145 @@
+"""Sensor realism for rendered views: depth noise and holes, colour pipeline, pose errors.
+
+Every effect is on by default at a mild level and switches off on its own (set it to 0 /
+False; ``SensorConfig.clean()`` turns all off). Depth: axial noise growing with distance
+(Kinect-style ``sigma = 0.0012 + 0.0019 (z - 0.4)^2`` m, Nguyen et al. 2012, times
+``depth_noise``), no reading at grazing incidence, at depth discontinuities (with probability
+``edge_dropout``), in random blobs (``dropout`` of the pixels) and outside the range, then
+millimetre quantisation. Colour: per-frame exposure and white balance drifting smoothly along
+the scan (auto-exposure), gamma 2.2, per-pixel noise. Poses: the written poses carry a small
+per-frame error and a drift that accumulates along the scan.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from odinseg.data.synthetic.appearance import tone_map
+
+
+@dataclass
+class SensorConfig:
+    """Sensor effects (0 / False disables each)."""
+
+    depth_noise: float = 1.0
+    grazing_angle_deg: float = 80.0
+    edge_dropout: float = 0.5
+    dropout: float = 0.005
+    depth_range: tuple[float, float] | None = (0.2, 10.0)
+    quantize_depth: bool = True
+    color_noise: float = 2.0
+    exposure_jitter: float = 0.12
+    white_balance_jitter: float = 0.04
+    pose_noise_m: float = 0.003
+    pose_noise_deg: float = 0.15
+    pose_drift_m: float = 0.001
+    pose_drift_deg: float = 0.05
+
+    @classmethod
+    def clean(cls) -> SensorConfig:
+        """A perfect sensor: exact depth (still millimetre-quantised), colour and poses."""
+        return cls(depth_noise=0.0, grazing_angle_deg=90.0, edge_dropout=0.0, dropout=0.0,
+                   depth_range=None, quantize_depth=True, color_noise=0.0, exposure_jitter=0.0,
+                   white_balance_jitter=0.0, pose_noise_m=0.0, pose_noise_deg=0.0,
+                   pose_drift_m=0.0, pose_drift_deg=0.0)
+
+
+def _ar1(rng: np.random.Generator, steps: int, dims: int, std: float, rho: float = 0.8) -> np.ndarray:
+    """Stationary AR(1) series [steps,dims] with marginal std ``std``."""
+    out = np.zeros((steps, dims))
+    if std <= 0 or steps == 0:
+        return out
+    out[0] = rng.normal(0, std, dims)
+    innovation = std * math.sqrt(1 - rho * rho)
+    for i in range(1, steps):
+        out[i] = rho * out[i - 1] + rng.normal(0, innovation, dims)
+    return out
+
+
+def frame_gains(rng: np.random.Generator, num_frames: int, config: SensorConfig
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame exposure gain [V] and white-balance gains [V,3] (mean 1 in log space)."""
+    exposure = np.exp(_ar1(rng, num_frames, 1, config.exposure_jitter)[:, 0])
+    balance = np.exp(_ar1(rng, num_frames, 3, config.white_balance_jitter))
+    return exposure, balance
+
+
+def sensor_color(radiance: np.ndarray, exposure: float, balance: np.ndarray, noise: float,
+                 rng: np.random.Generator) -> np.ndarray:
+    """Linear radiance [H,W,3] -> uint8 [H,W,3] through exposure, white balance, gamma, noise."""
+    value = tone_map(radiance * exposure * balance[None, None]) * 255.0
+    if noise > 0:
+        value = value + rng.normal(0.0, noise, value.shape)
+    return np.clip(np.round(value), 0, 255).astype(np.uint8)
+
+
+def quantize_mm(depth: np.ndarray) -> np.ndarray:
+    """Metres -> float32 metres on the millimetre grid (as a 16-bit millimetre PNG stores it)."""
+    return (np.round(depth * 1000.0).astype(np.float32) / np.float32(1000.0)).astype(np.float32)
+
+
+def sensor_depth(depth: np.ndarray, incidence: np.ndarray, rng: np.random.Generator,
+                 config: SensorConfig) -> np.ndarray:
+    """Exact z-depth [H,W] (0 = no surface) -> sensor depth float32 [H,W] (0 = no reading).
+
+    incidence: |cos| between each pixel's ray and the surface normal [H,W].
+    """
+    import cv2
+
+    valid = depth > 0
+    out = depth.astype(np.float64).copy()
+    if config.depth_noise > 0:
+        sigma = config.depth_noise * (0.0012 + 0.0019 * (out - 0.4) ** 2)
+        out = out + rng.normal(0.0, 1.0, out.shape) * sigma
+    if config.grazing_angle_deg < 90:
+        valid &= incidence >= math.cos(math.radians(config.grazing_angle_deg))
+    if config.edge_dropout > 0:
+        jump = np.zeros_like(valid)
+        diff_x = np.abs(np.diff(depth, axis=1)) > 0.05 * np.minimum(depth[:, 1:], depth[:, :-1]) + 0.02
+        diff_y = np.abs(np.diff(depth, axis=0)) > 0.05 * np.minimum(depth[1:], depth[:-1]) + 0.02
+        jump[:, 1:] |= diff_x
+        jump[:, :-1] |= diff_x
+        jump[1:] |= diff_y
+        jump[:-1] |= diff_y
+        valid &= ~(jump & (rng.random(depth.shape) < config.edge_dropout))
+    if config.dropout > 0:
+        h, w = depth.shape
+        coarse = rng.random((max(1, h // 12), max(1, w // 12))).astype(np.float32)
+        field = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+        valid &= field > np.quantile(field, config.dropout)
+    if config.depth_range is not None:
+        valid &= (out >= config.depth_range[0]) & (out <= config.depth_range[1])
+    valid &= out > 0
+    out = np.where(valid, out, 0.0)
+    if config.quantize_depth:
+        return quantize_mm(out)
+    return out.astype(np.float32)
+
+
+def _rotation(axis_angle: np.ndarray) -> np.ndarray:
+    """Rodrigues: axis-angle [3] (radians) -> rotation [3,3]."""
+    angle = float(np.linalg.norm(axis_angle))
+    if angle < 1e-15:
+        return np.eye(3)
+    k = axis_angle / angle
+    skew = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * skew + (1 - math.cos(angle)) * skew @ skew
+
+
+def perturb_poses(poses: np.ndarray, rng: np.random.Generator, config: SensorConfig) -> np.ndarray:
+    """Written poses [N,4,4]: drift (random walk along the sequence) + per-frame error, both
+    applied about the camera centre."""
+    num = poses.shape[0]
+    drift_t = np.cumsum(rng.normal(0.0, config.pose_drift_m, (num, 3)), axis=0)
+    drift_r = np.cumsum(rng.normal(0.0, math.radians(config.pose_drift_deg), (num, 3)), axis=0)
+    noise_t = rng.normal(0.0, config.pose_noise_m, (num, 3))
+    noise_r = rng.normal(0.0, math.radians(config.pose_noise_deg), (num, 3))
+    out = poses.copy()
+    for i in range(num):
+        rotation = _rotation(drift_r[i] + noise_r[i])
+        out[i, :3, :3] = rotation @ poses[i, :3, :3]
+        out[i, :3, 3] = poses[i, :3, 3] + drift_t[i] + noise_t[i]
+    return out

@@ -1,0 +1,167 @@
+"""Calibration statistics of a labelled scene (DESIGN.md section 6, "Synthetic benchmark
+calibration"), computed from an ``odinseg.data.Scene`` alone, so they apply to any dataset
+read back from disk as well as to freshly generated scenes.
+
+- ``instance_views``: per object instance, the views showing at least ``min_pixels`` of it,
+  and whether some view has the whole instance inside its frustum (all target points
+  project into the image in front of the camera; occlusion is ignored);
+- ``segment_purity``: how often superpoints cross instance boundaries;
+- ``adjacent_same_class_pairs``: same-class instances whose surfaces come within ``gap``;
+- ``class_guessing_accuracy``: leave-one-scene-out k-NN class guessing from colour features
+  only and from shape (box size and height) features only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from odinseg.data.classes import STUFF_IDS
+
+
+def _np(tensor) -> np.ndarray:
+    return tensor.detach().cpu().numpy() if hasattr(tensor, "detach") else np.asarray(tensor)
+
+
+def object_instances(scene) -> list[int]:
+    """Instance ids of the labelled objects (not wall/floor, not void) of a scene's cloud."""
+    semantic, instance = _np(scene.semantic_points), _np(scene.instance_points)
+    ids = np.unique(instance[(instance > 0) & ~np.isin(semantic, STUFF_IDS) & (semantic > 0)])
+    return ids.tolist()
+
+
+def instance_views(scene, min_pixels: int = 20) -> dict[int, dict]:
+    """Per object instance: ``views`` (count with >= min_pixels pixels) and ``fully_inside``
+    (some view's frustum contains all of its target points)."""
+    points = _np(scene.points).astype(np.float64)
+    instance = _np(scene.instance_points)
+    frames = _np(scene.instance)
+    K = _np(scene.intrinsics).astype(np.float64)
+    poses = _np(scene.cam_to_world).astype(np.float64)
+    height, width = frames.shape[1:]
+    pixel_counts = [np.bincount(f.ravel(), minlength=int(instance.max()) + 1) for f in frames]
+    out = {}
+    for inst in object_instances(scene):
+        xyz = points[instance == inst]
+        views = sum(1 for c in pixel_counts if inst < len(c) and c[inst] >= min_pixels)
+        fully = False
+        for v in range(frames.shape[0]):
+            R, t = poses[v, :3, :3], poses[v, :3, 3]
+            cam = (xyz - t) @ R  # world -> camera
+            if (cam[:, 2] <= 0).any():
+                continue
+            uv = cam[:, :2] / cam[:, 2:3] @ K[v, :2, :2].T + K[v, :2, 2]
+            if ((uv[:, 0] >= -0.5) & (uv[:, 0] < width - 0.5) & (uv[:, 1] >= -0.5)
+                    & (uv[:, 1] < height - 0.5)).all():
+                fully = True
+                break
+        out[inst] = {"views": views, "fully_inside": fully}
+    return out
+
+
+def segment_purity(segments: np.ndarray, instance: np.ndarray) -> dict[str, float]:
+    """Superpoints crossing instances: ``crossing_segments`` (fraction of segments holding
+    points of two or more instances, void counting as one), ``crossing_points`` (fraction of
+    points not in their segment's majority instance: what a segment-level oracle gets wrong)."""
+    segments, instance = np.asarray(segments), np.asarray(instance)
+    _, seg = np.unique(segments, return_inverse=True)
+    _, inst = np.unique(instance, return_inverse=True)
+    pairs, counts = np.unique(seg * (inst.max() + 1) + inst, return_counts=True)
+    pair_seg = pairs // (inst.max() + 1)
+    per_segment = np.bincount(pair_seg, minlength=seg.max() + 1)
+    majority = np.zeros(seg.max() + 1, dtype=np.int64)
+    np.maximum.at(majority, pair_seg, counts)
+    return {"num_segments": int(seg.max() + 1),
+            "crossing_segments": float((per_segment > 1).mean()),
+            "crossing_points": float(1.0 - majority.sum() / segments.shape[0])}
+
+
+def adjacent_same_class_pairs(scene, gap: float = 0.025) -> int:
+    """Pairs of object instances of one class whose target points come within ``gap`` m."""
+    from scipy.spatial import cKDTree
+
+    points = _np(scene.points).astype(np.float64)
+    semantic, instance = _np(scene.semantic_points), _np(scene.instance_points)
+    ids = object_instances(scene)
+    label = {i: int(np.bincount(semantic[instance == i]).argmax()) for i in ids}
+    pairs = 0
+    for a_index, a in enumerate(ids):
+        tree = cKDTree(points[instance == a])
+        for b in ids[a_index + 1:]:
+            if label[a] != label[b]:
+                continue
+            distance, _ = tree.query(points[instance == b], k=1, distance_upper_bound=gap)
+            pairs += int(np.isfinite(distance).any())
+    return pairs
+
+
+def scene_statistics(scene, raw_segments: np.ndarray | None = None, min_pixels: int = 20) -> dict:
+    """Calibration numbers of one scene (see the module docstring)."""
+    views = instance_views(scene, min_pixels)
+    counts = [v["views"] for v in views.values()]
+    depth = _np(scene.depth)
+    stats = {
+        "scene_id": scene.scene_id,
+        "num_views": scene.num_views,
+        "num_points": scene.num_points,
+        "num_object_instances": len(views),
+        "never_fully_in_frame": float(np.mean([not v["fully_inside"] for v in views.values()]))
+        if views else 0.0,
+        "median_views_per_instance": float(np.median(counts)) if counts else 0.0,
+        "instances_in_5_views": float(np.mean([c >= 5 for c in counts])) if counts else 0.0,
+        "adjacent_same_class_pairs": adjacent_same_class_pairs(scene),
+        "valid_depth": float((depth > 0).mean()),
+    }
+    instance = _np(scene.instance_points)
+    if scene.segments is not None:
+        stats["segments"] = segment_purity(_np(scene.segments), instance)
+    if raw_segments is not None:
+        stats["raw_segments"] = segment_purity(raw_segments, instance)
+    return stats
+
+
+def instance_features(scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per object instance: colour features [I,6] (mean, std of RGB), shape features [I,5]
+    (sorted horizontal extents, vertical extent, bottom and top height), labels [I]."""
+    points = _np(scene.points).astype(np.float64)
+    colors = _np(scene.colors).astype(np.float64) / 255.0
+    semantic, instance = _np(scene.semantic_points), _np(scene.instance_points)
+    color_f, shape_f, labels = [], [], []
+    for inst in object_instances(scene):
+        mask = instance == inst
+        xyz, rgb = points[mask], colors[mask]
+        extent = xyz.max(0) - xyz.min(0)
+        color_f.append(np.concatenate([rgb.mean(0), rgb.std(0)]))
+        shape_f.append([max(extent[0], extent[1]), min(extent[0], extent[1]), extent[2],
+                        xyz[:, 2].min(), xyz[:, 2].max()])
+        labels.append(int(np.bincount(semantic[mask]).argmax()))
+    return np.array(color_f).reshape(-1, 6), np.array(shape_f).reshape(-1, 5), np.array(labels, dtype=np.int64)
+
+
+def class_guessing_accuracy(scenes, k: int = 5) -> dict[str, float]:
+    """Leave-one-scene-out k-NN accuracy of guessing object classes from colour alone and
+    from shape alone (features standardised on the training scenes), plus the majority-class
+    rate for reference."""
+    per_scene = [instance_features(s) for s in scenes]
+    result = {}
+    for name, column in (("color", 0), ("shape", 1)):
+        correct = total = 0
+        for held in range(len(per_scene)):
+            train = [f for i, f in enumerate(per_scene) if i != held]
+            x_train = np.concatenate([f[column] for f in train])
+            y_train = np.concatenate([f[2] for f in train])
+            x_test, y_test = per_scene[held][column], per_scene[held][2]
+            if x_train.shape[0] == 0 or x_test.shape[0] == 0:
+                continue
+            mean, std = x_train.mean(0), x_train.std(0) + 1e-9
+            a, b = (x_train - mean) / std, (x_test - mean) / std
+            distance = ((b[:, None, :] - a[None, :, :]) ** 2).sum(-1)
+            nearest = np.argsort(distance, axis=1, kind="stable")[:, :k]
+            for row, truth in zip(y_train[nearest], y_test):
+                values, votes = np.unique(row, return_counts=True)
+                correct += int(values[votes.argmax()] == truth)
+                total += 1
+        result[f"{name}_only"] = correct / max(total, 1)
+    labels = np.concatenate([f[2] for f in per_scene]) if per_scene else np.zeros(0, np.int64)
+    result["majority_class"] = float(np.bincount(labels).max() / labels.shape[0]) if labels.size else 0.0
+    result["num_instances"] = int(labels.shape[0])
+    return result
