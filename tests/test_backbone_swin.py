@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from torch import nn
 
@@ -9,6 +10,7 @@ from odinseg.model.swin import (
     SHIFT_MASK_VALUE,
     PatchMerging,
     SwinBlock,
+    SwinTransformer,
     relative_position_index,
     shifted_window_mask,
     window_partition,
@@ -143,3 +145,37 @@ def test_patch_merging_concatenation_order_and_odd_sizes():
     torch.testing.assert_close(captured["x"][0, 0, 0], torch.cat([x[0, 0, 0], x[0, 1, 0], x[0, 0, 1], x[0, 1, 1]]))
     torch.testing.assert_close(captured["x"][0, 2, 1], torch.cat([x[0, 4, 2], torch.zeros(6)]))
     assert isinstance(merge.reduction, nn.Linear) and merge.reduction.bias is None
+
+
+# Numbers from the official Mask2Former SwinTransformer (segmentation Swin) run outside this
+# repository: embed 16, depths 2/2/2/2, heads 1/2/2/4, window 4, no drop path, every weight
+# (sorted by name, relative_position_index excluded) filled with 0.1 sin(0.7 i + key index),
+# input sin(0.05 i) of shape [2,3,50,70] (padding in the patch embedding and the windows).
+# Per output: (shape, sum, sum |x|, x.flatten()[0, 7, n // 3, n - 1]).
+OFFICIAL_SWIN = {
+    "res2": ([2, 16, 13, 18], 491.99062573651327, 642.9926301503278, [-0.02578537, -0.02817154, 0.20040348, 0.03353985]),
+    "res3": ([2, 32, 7, 9], -53.44392137811519, 325.1076534332242, [0.05172503, 0.05289882, -0.18711741, -0.06967674]),
+    "res4": ([2, 64, 4, 5], -25.467478930251673, 228.8900343591813, [0.09443913, 0.09308054, 0.09359069, -0.06557698]),
+    "res5": ([2, 128, 2, 3], 4.946087256306782, 132.45579079876188, [-0.13205425, -0.08703966, 0.04631699, -0.06149099]),
+}
+
+
+def test_swin_forward_matches_official_numbers():
+    model = SwinTransformer(embed_dim=16, depths=(2, 2, 2, 2), num_heads=(1, 2, 2, 4), window=4,
+                            drop_path_rate=0.0).eval()
+    state = model.state_dict()
+    assert len(state) == 133 - 8  # the official dict minus its 8 relative_position_index buffers
+    for index, key in enumerate(sorted(state)):
+        n = state[key].numel()
+        state[key] = (0.1 * torch.sin(0.7 * torch.arange(n, dtype=torch.float64) + index)).float().view(state[key].shape)
+    model.load_state_dict(state)
+    x = torch.sin(0.05 * torch.arange(2 * 3 * 50 * 70, dtype=torch.float64)).float().view(2, 3, 50, 70)
+    with torch.no_grad():
+        out = model(x)
+    for name, (shape, total, absolute, values) in OFFICIAL_SWIN.items():
+        flat = out[name].double().flatten()
+        assert list(out[name].shape) == shape
+        assert flat.sum().item() == pytest.approx(total, rel=1e-4, abs=1e-3)
+        assert flat.abs().sum().item() == pytest.approx(absolute, rel=1e-5)
+        picked = flat[[0, 7, flat.numel() // 3, flat.numel() - 1]]
+        torch.testing.assert_close(picked, torch.tensor(values, dtype=torch.float64), rtol=1e-4, atol=2e-6)
