@@ -18,6 +18,7 @@ from odinseg import __version__
 COMMANDS: dict[str, str] = {
     "eval": "odinseg.evaluation.cli",
     "train": "odinseg.train.cli",
+    "synth": "odinseg.data.synthetic.cli",
 }
 
 
