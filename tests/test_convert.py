@@ -868,3 +868,42 @@ def test_mobilenet_forward_matches_deep_sort_model_numbers():
         assert flat.abs().sum().item() == pytest.approx(absolute, rel=1e-5)
         picked = flat[[0, 7, flat.numel() // 3, flat.numel() - 1]]
         torch.testing.assert_close(picked, torch.tensor(values, dtype=torch.float64), rtol=1e-4, atol=1e-5)
+
+
+# Numbers from ODIN's (= detectron2's) ResNet-50 with FrozenBN and stride_in_1x1=False, run
+# outside this repository: weights sorted by detectron2 name, filled with 0.1 sin(0.7 i + key
+# index) (+1 for running variances, +0.2 for BN gammas), input sin(0.05 i) of shape
+# [2,3,64,96]: (shape, sum, sum |x|, x.flatten()[0, 7, n // 3, n - 1]).
+OFFICIAL_DETECTRON2_R50 = {
+    "res2": ([2, 256, 16, 24], 14069.209410143085, [0.062047, 0.065806, 0.025044, 0.044829]),
+    "res3": ([2, 512, 8, 12], 10109.930052333511, [0.049661, 0.138192, 0.131467, 0.10221]),
+    "res4": ([2, 1024, 4, 6], 15824.220923169982, [0.967842, 0.0, 0.230505, 0.0]),
+    "res5": ([2, 2048, 2, 3], 26704.329951925203, [2.086261, 4.091036, 3.745681, 2.553592]),
+}
+
+
+def test_resnet50_forward_matches_detectron2_numbers():
+    d2 = {k: torch.from_numpy(v) for k, v in official_torchvision_to_d2(torchvision_resnet_state(50, counter=False)).items()
+          if not k.startswith("stem.fc")}
+    assert len(d2) == 265  # the detectron2 backbone's state dict
+    for index, key in enumerate(sorted(d2)):
+        n = d2[key].numel()
+        value = 0.1 * torch.sin(0.7 * torch.arange(n, dtype=torch.float64) + index)
+        if key.endswith("norm.running_var"):
+            value = 1.0 + value
+        elif key.endswith("norm.weight"):
+            value = 0.2 + value
+        d2[key] = value.float().view(d2[key].shape)
+    model = build_backbone(BackboneConfig(name="resnet50")).eval()
+    state, report = convert_backbone(d2, model)
+    assert report.complete
+    model.load_state_dict(state)
+    x = torch.sin(0.05 * torch.arange(2 * 3 * 64 * 96, dtype=torch.float64)).float().view(2, 3, 64, 96)
+    with torch.no_grad():
+        out = model(x)
+    for name, (shape, total, values) in OFFICIAL_DETECTRON2_R50.items():
+        flat = out[name].double().flatten()
+        assert list(out[name].shape) == shape
+        assert flat.sum().item() == pytest.approx(total, rel=1e-5)  # all >= 0 after the ReLU
+        picked = flat[[0, 7, flat.numel() // 3, flat.numel() - 1]]
+        torch.testing.assert_close(picked, torch.tensor(values, dtype=torch.float64), rtol=1e-4, atol=2e-6)
