@@ -19,6 +19,9 @@ COMMANDS: dict[str, str] = {
     "eval": "odinseg.evaluation.cli",
     "train": "odinseg.train.cli",
     "synth": "odinseg.data.synthetic.cli",
+    "segment": "odinseg.inference.cli",
+    "demo": "odinseg.inference.demo",
+    "convert-weights": "odinseg.model.convert_cli",
 }
 
 

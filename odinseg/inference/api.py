@@ -77,7 +77,8 @@ def _resized_hw(height: int, width: int, short_edge: int | None) -> tuple[int, i
 def _image_tensor(rgb) -> torch.Tensor:
     """[H,W,3] or [3,H,W] uint8 (numpy or torch) -> [3,H,W] uint8 tensor."""
     if isinstance(rgb, np.ndarray):
-        rgb = torch.from_numpy(np.ascontiguousarray(rgb))
+        rgb = np.ascontiguousarray(rgb)
+        rgb = torch.from_numpy(rgb if rgb.flags.writeable else rgb.copy())
     if not isinstance(rgb, torch.Tensor):
         raise InputError(f"rgb: expected a uint8 image array, got {type(rgb).__name__}")
     if rgb.dtype != torch.uint8:
@@ -309,6 +310,26 @@ def _read_weights(path: Path) -> dict[str, torch.Tensor]:
     return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
 
 
+def resolve_checkpoint(folder_or_preset: str | Path | None) -> Path | str:
+    """The checkpoint folder (or preset name) that ``folder_or_preset`` names; InputError
+    when it is neither a folder with the checkpoint files nor a preset."""
+    if folder_or_preset is None:
+        if not (SHIPPED_MODEL / CHECKPOINT_FILES[0]).is_file():
+            raise InputError(f"{SHIPPED_MODEL}: the shipped model is not installed; pass a checkpoint folder")
+        return SHIPPED_MODEL
+    if isinstance(folder_or_preset, str) and folder_or_preset in PRESETS:
+        return folder_or_preset
+    folder = Path(folder_or_preset)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not a checkpoint folder ({', '.join(CHECKPOINT_FILES)}) "
+                         f"nor a preset name ({', '.join(PRESETS)})")
+    for name in CHECKPOINT_FILES:
+        if not (folder / name).is_file():
+            raise InputError(f"{folder / name}: not found (a checkpoint folder needs "
+                             f"{', '.join(CHECKPOINT_FILES)})")
+    return folder
+
+
 def build_model(folder_or_preset: str | Path | None = None):
     """(model, classes, folder) from a checkpoint folder, a preset name (random weights;
     folder None) or, with None, the shipped model."""
@@ -316,18 +337,12 @@ def build_model(folder_or_preset: str | Path | None = None):
     from odinseg.model import presets
     from odinseg.model.odin import ODIN, ODINConfig
 
-    if folder_or_preset is None:
-        folder_or_preset = SHIPPED_MODEL
-        if not (SHIPPED_MODEL / CHECKPOINT_FILES[0]).is_file():
-            raise InputError(f"{SHIPPED_MODEL}: the shipped model is not installed; pass a checkpoint folder")
-    if isinstance(folder_or_preset, str) and folder_or_preset in PRESETS:
-        log.warning("preset %s: randomly initialised weights (untrained)", folder_or_preset)
+    resolved = resolve_checkpoint(folder_or_preset)
+    if isinstance(resolved, str):
+        log.warning("preset %s: randomly initialised weights (untrained)", resolved)
         classes = scannet20()
-        return ODIN(getattr(presets, folder_or_preset)(num_classes=len(classes))), classes, None
-    folder = Path(folder_or_preset)
-    if not folder.is_dir():
-        raise InputError(f"{folder}: not a checkpoint folder ({', '.join(CHECKPOINT_FILES)}) "
-                         f"nor a preset name ({', '.join(PRESETS)})")
+        return ODIN(getattr(presets, resolved)(num_classes=len(classes))), classes, None
+    folder = resolved
     config = load_config(folder / "config.yaml", ODINConfig)
     classes = _read_classes(folder / "classes.json")
     state = _read_weights(folder / "model.safetensors")

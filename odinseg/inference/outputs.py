@@ -166,8 +166,8 @@ def write_scene_outputs(result: SceneInstances, rgb, out_dir: str | Path, *, min
                     for name, score in zip(result.label_names(), _numpy(result.scores))]
         for v in views:
             image = _numpy(rgb[v]).transpose(1, 2, 0)
-            drawn = draw_instances(image, _numpy(result.frame_instance_map(int(v), min_score)),
-                                   captions, num_instances=result.num_instances)
+            index = result.frame_instance_map(int(v), min_score)
+            drawn = draw_instances(image, _numpy(index), captions, num_instances=result.num_instances)
             write_png(overlay_dir / f"{frame_ids[v]}.png", drawn)
         written["overlays"] = overlay_dir
     if viewer:

@@ -7,7 +7,7 @@ every written file (0 = no instance), matching the project's instance-label conv
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -47,6 +47,8 @@ class SceneInstances:
     pixel_points: torch.Tensor | None = None
     frame_ids: list[int] | None = None
     scene_id: str = ""
+    _point_instance: dict[float, torch.Tensor] = field(default_factory=dict, init=False, repr=False,
+                                                       compare=False)
 
     @property
     def num_instances(self) -> int:
@@ -65,8 +67,11 @@ class SceneInstances:
 
     def point_instance(self, min_score: float = 0.0) -> torch.Tensor:
         """[M] int64: index k of the highest-scoring instance (score >= min_score) covering
-        each point, -1 for points in none."""
-        return _first_covering(self.masks, self.scores, min_score)
+        each point, -1 for points in none (memoised: results are not meant to be mutated)."""
+        key = float(min_score)
+        if key not in self._point_instance:
+            self._point_instance[key] = _first_covering(self.masks, self.scores, key)
+        return self._point_instance[key]
 
     def filter(self, min_score: float) -> SceneInstances:
         """The instances scoring at least ``min_score`` (points and semantic unchanged)."""

@@ -142,7 +142,7 @@ def estimate_normals(points: torch.Tensor, k: int = 16) -> torch.Tensor:
 
 def pixel_to_point(depth: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                    points: torch.Tensor, *, max_distance: float = PIXEL_MATCH_DISTANCE,
-                   views_per_chunk: int = 4) -> torch.Tensor:
+                   views_per_chunk: int = 8) -> torch.Tensor:
     """The target point each pixel sees: [V,H,W] int64, -1 for pixels without depth or whose
     3D point has no target point within ``max_distance``. depth [V,H,W], intrinsics [V,3,3],
     cam_to_world [V,4,4], points [M,3]."""

@@ -1,0 +1,173 @@
+"""``odinseg segment INPUT --out OUT``: 3D instances for a scene, 2D instances for an image.
+
+INPUT is a ScanNet-layout scene folder, a plain folder of colour/depth/pose frames with an
+intrinsics.txt (see :mod:`odinseg.inference.readers`), a ScanNet ``.sens`` file, or an image.
+Everything is written into a temporary folder beside OUT and renamed into place at the end,
+so OUT never holds half-written results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+HELP = "segment your own data: a scene folder / .sens file (3D) or an image (2D)"
+
+
+def add_model_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options shared by ``segment`` and ``demo``."""
+    parser.add_argument("--checkpoint", metavar="C", default=None,
+                        help="checkpoint folder (model.safetensors, config.yaml, classes.json) or preset "
+                             "name (random weights); default: the shipped model")
+    parser.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    parser.add_argument("--short-edge", type=int, default=None, metavar="PX",
+                        help="downscale views so the shorter edge has PX pixels before the model "
+                             "(0 = native size; default: the checkpoint's setting, else 240)")
+    parser.add_argument("--views-per-pass", type=int, default=None, metavar="N",
+                        help="most views the model sees at once; longer scenes run in interleaved "
+                             "passes that are merged (default 30)")
+    parser.add_argument("--min-score", type=float, default=0.5,
+                        help="hide weaker instances in the pictures (PLY colours, overlays, viewer); "
+                             "predictions.json and the ScanNet files keep all (default 0.5)")
+    parser.add_argument("--max-overlays", type=int, default=30, metavar="N",
+                        help="draw at most N frames into overlays/, evenly spaced (default 30)")
+    parser.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("input", metavar="INPUT",
+                        help="ScanNet-layout scene folder, plain folder (color/ depth/ pose/ intrinsics.txt), "
+                             ".sens file, or an image file")
+    parser.add_argument("--out", required=True, metavar="OUT", help="output folder")
+    parser.add_argument("--mode", choices=("auto", "2d", "3d"), default="auto",
+                        help="auto: 2D for an image, 3D otherwise; 2d on a scene segments every frame alone")
+    parser.add_argument("--stride", type=int, default=1, metavar="S", help="take every S-th frame (default 1)")
+    parser.add_argument("--frames", type=int, default=None, metavar="N", help="use at most N frames")
+    parser.add_argument("--depth-scale", type=float, default=1000.0, metavar="U",
+                        help="depth png units per metre (default 1000: millimetres)")
+    parser.add_argument("--no-mesh", action="store_true",
+                        help="ignore a scene folder's mesh: predict on the 2 cm sensor point cloud")
+    parser.add_argument("--score-threshold", type=float, default=0.0,
+                        help="drop instances scoring below this from every output (default 0: keep all)")
+    add_model_arguments(parser)
+
+
+@contextlib.contextmanager
+def staged_output(out: str | Path, *, overwrite: bool) -> Iterator[Path]:
+    """Yield a fresh temporary folder beside ``out``; on success it replaces ``out``, on any
+    error it is removed (``out`` untouched)."""
+    from odinseg.errors import InputError
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise InputError(f"{out}: already exists and is not empty (pass --overwrite to replace it)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        yield staging
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    if out.exists():
+        old = out.with_name(f".{out.name}.old-{os.getpid()}")
+        out.rename(old)
+        staging.rename(out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        staging.rename(out)
+
+
+def load_segmenter(args: argparse.Namespace, **extra):
+    from odinseg.inference.api import load_model
+
+    options = dict(extra)
+    if args.short_edge is not None:
+        options["short_edge"] = args.short_edge or None
+    if args.views_per_pass is not None:
+        options["views_per_pass"] = args.views_per_pass
+    return load_model(args.checkpoint, device=args.device, **options)
+
+
+def summarize_scene(result, min_score: float, shown: int = 10) -> list[str]:
+    """Lines describing a 3D result (the strongest instances first)."""
+    strong = result.filter(min_score)
+    counts = strong.masks.sum(1).tolist()
+    lines = [f"{result.scene_id or 'scene'}: {result.num_views} views, {result.num_points} target points, "
+             f"{strong.num_instances} instances scoring >= {min_score:g} "
+             f"({result.num_instances} in predictions.json)"]
+    for k, (name, score) in enumerate(zip(strong.label_names()[:shown], strong.scores.tolist())):
+        lines.append(f"  {k + 1:3d} {name:<16} {score:.2f}  {counts[k]} points")
+    if strong.num_instances > shown:
+        lines.append(f"  ... {strong.num_instances - shown} more")
+    return lines
+
+
+def _segment_frames_2d(segmenter, images: list[tuple[str, object]], staging: Path, min_score: float) -> list[str]:
+    """2D mode: every image on its own. images: (name, [H,W,3] uint8)."""
+    from odinseg.inference.outputs import image_predictions, write_image_outputs, write_json
+    from odinseg.inference.overlay import draw_instances, write_png
+
+    if len(images) == 1:
+        name, rgb = images[0]
+        result = segmenter.segment_image(rgb)
+        write_image_outputs(result, staging, name=name, min_score=min_score)
+        strong = result.filter(min_score)
+        return [f"{name}: {strong.num_instances} instances scoring >= {min_score:g} "
+                f"({result.num_instances} in predictions.json)"]
+    (staging / "overlays").mkdir()
+    frames = []
+    for name, rgb in images:
+        result = segmenter.segment_image(rgb)
+        captions = [f"{n} {s:.2f}" for n, s in zip(result.label_names(), result.scores.tolist())]
+        drawn = draw_instances(result.rgb.permute(1, 2, 0).numpy(), result.instance_map(min_score).numpy(),
+                               captions, num_instances=result.num_instances)
+        write_png(staging / "overlays" / f"{name}.png", drawn)
+        frames.append(image_predictions(result, name))
+    write_json(staging / "predictions.json", {"mode": "2d", "frames": frames})
+    return [f"{len(images)} frames segmented one by one in 2D"]
+
+
+def run(args: argparse.Namespace) -> int:
+    from odinseg.errors import InputError
+    from odinseg.inference.api import resolve_checkpoint
+    from odinseg.inference.outputs import write_scene_outputs
+    from odinseg.inference.readers import input_kind, read_image_input, read_scene_input
+
+    resolve_checkpoint(args.checkpoint)  # a wrong --checkpoint fails before any reading
+    source = Path(args.input)
+    kind = input_kind(source)
+    mode = args.mode if args.mode != "auto" else ("2d" if kind == "image" else "3d")
+    if args.stride < 1 or (args.frames is not None and args.frames < 1):
+        raise InputError("--stride / --frames: expected integers >= 1")
+    with staged_output(args.out, overwrite=args.overwrite) as staging:
+        if mode == "2d":
+            if kind == "image":
+                images = [(source.name, read_image_input(source))]
+            else:
+                scene = read_scene_input(source, depth_scale=args.depth_scale, frame_stride=args.stride,
+                                         max_frames=args.frames, load_mesh=False)
+                frame_ids = scene.frame_ids or list(range(scene.num_views))
+                images = [(str(i), scene.rgb[v].permute(1, 2, 0).numpy()) for v, i in enumerate(frame_ids)]
+            segmenter = load_segmenter(args, score_threshold=args.score_threshold)
+            lines = _segment_frames_2d(segmenter, images, staging, args.min_score)
+        else:
+            scene = read_scene_input(source, depth_scale=args.depth_scale, frame_stride=args.stride,
+                                     max_frames=args.frames, load_mesh=not args.no_mesh)
+            segmenter = load_segmenter(args, score_threshold=args.score_threshold)
+            result = segmenter.segment_scene(scene, progress=True)
+            write_scene_outputs(result, scene.rgb, staging, min_score=args.min_score,
+                                max_overlays=args.max_overlays, submission=bool(scene.scene_id))
+            lines = summarize_scene(result, args.min_score)
+    print("\n".join(lines))
+    out = Path(args.out)
+    print(f"wrote {out}/: " + ", ".join(sorted(p.name + ("/" if p.is_dir() else "") for p in out.iterdir())))
+    if (out / "viewer.html").is_file():
+        print(f"viewer: {(out / 'viewer.html').resolve()}")
+    return 0
