@@ -61,10 +61,9 @@ def run(args: argparse.Namespace) -> int:
     from odinseg.data.scannet import write_benchmark_gt
     from odinseg.data.synthetic import SynthConfig, generate
     from odinseg.evaluation import write_results_json
+    from odinseg.inference.api import resolve_checkpoint
     from odinseg.inference.cli import load_segmenter, staged_output, summarize_scene
     from odinseg.inference.outputs import write_scene_outputs
-
-    from odinseg.inference.api import resolve_checkpoint
 
     resolve_checkpoint(args.checkpoint)
     out = Path(args.out)
