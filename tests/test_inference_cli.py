@@ -127,6 +127,16 @@ def test_bad_inputs_are_one_line_and_leave_nothing(tmp_path, checkpoint, scene, 
     assert main(["segment", str(folder), "--out", str(tmp_path / "o1"), "--checkpoint",
                  str(tmp_path / "no_ckpt")]) == 2
     assert "no_ckpt" in one_line_error(capsys)
+    empty = write_plain_folder(scene, tmp_path / "empty")
+    for png in (empty / "depth").iterdir():
+        cv2.imwrite(str(png), np.zeros((36, 48), np.uint16))
+    assert segment([str(empty), "--out", str(tmp_path / "o1")], checkpoint) == 2
+    assert "no valid depth" in one_line_error(capsys)
+    for pose in (empty / "pose").iterdir():
+        pose.write_text("nan nan nan nan\n" * 4)
+    with pytest.warns(UserWarning, match="non-finite poses"):
+        assert segment([str(empty), "--out", str(tmp_path / "o1")], checkpoint) == 2
+    assert "no frame with a finite camera pose" in one_line_error(capsys)
     assert not (tmp_path / "o1").exists()
     # OUT not empty: refused unless --overwrite
     busy = tmp_path / "busy"

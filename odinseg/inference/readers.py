@@ -160,15 +160,26 @@ def read_scene_input(path: str | Path, *, depth_scale: float = 1000.0, frame_str
         raise InputError(f"{path}: an image has no depth, poses or intrinsics for 3D mode; give a scene "
                          "folder or .sens file, or segment the image in 2D (--mode 2d)")
     if kind == "sens":
-        return read_sens(path, frame_stride=frame_stride, max_frames=max_frames)
-    if kind == "frames":
-        return read_frame_folder(path, depth_scale=depth_scale, frame_stride=frame_stride,
-                                 max_frames=max_frames)
-    depth_files = sorted((path / "depth").glob("*.png"), key=lambda p: _natural_key(p.stem))
-    if depth_files:
-        check_depth_scale(read_png16(depth_files[0]) / np.float32(depth_scale), depth_files[0], depth_scale)
-    return read_scannet_scene(path, frame_stride=frame_stride, max_frames=max_frames, load_labels=False,
-                              load_mesh=load_mesh, depth_scale=depth_scale)
+        scene = read_sens(path, frame_stride=frame_stride, max_frames=max_frames)
+    elif kind == "frames":
+        scene = read_frame_folder(path, depth_scale=depth_scale, frame_stride=frame_stride,
+                                  max_frames=max_frames)
+    else:
+        depth_files = sorted((path / "depth").glob("*.png"), key=lambda p: _natural_key(p.stem))
+        if depth_files:
+            check_depth_scale(read_png16(depth_files[0]) / np.float32(depth_scale), depth_files[0],
+                              depth_scale)
+        scene = read_scannet_scene(path, frame_stride=frame_stride, max_frames=max_frames,
+                                   load_labels=False, load_mesh=load_mesh, depth_scale=depth_scale)
+    check_scene_depth(scene, path)
+    return scene
+
+
+def check_scene_depth(scene: Scene, source: str | Path) -> None:
+    """A 3D input must have some depth reading."""
+    if not bool((scene.depth > 0).any()):
+        raise InputError(f"{source}: no valid depth reading in any of its {scene.num_views} frames (all 0); "
+                         "3D mode needs depth (check the depth files and --depth-scale)")
 
 
 def read_image_input(path: str | Path) -> np.ndarray:
