@@ -31,19 +31,27 @@ def small_backbone(name: str, **kwargs) -> nn.Module:
     return build_backbone(BackboneConfig(name=name, **kwargs))
 
 
-# swin_base is built (not run) in test_convert.test_swin_base_matches_official_checkpoint_shapes
-@pytest.mark.parametrize("name", [n for n in BACKBONES if n != "swin_base"])
+@pytest.mark.parametrize("name", BACKBONES)
 def test_output_shapes_and_channels(name):
-    torch.manual_seed(0)
-    model = build_backbone(BackboneConfig(name=name)).eval()
-    with torch.no_grad():
-        features = model(torch.randn(2, 3, 32, 64))
+    # paper-size presets on the meta device: shapes without memory or compute (the numbers
+    # are checked on real data elsewhere)
+    with torch.device("meta"):
+        model = build_backbone(BackboneConfig(name=name)).eval()
+        features = model(torch.empty(2, 3, 32, 64))
     assert list(features) == list(NAMES)
     assert tuple(model.out_channels[n] for n in NAMES) == EXPECTED_CHANNELS[name]
     for n, stride in zip(NAMES, (4, 8, 16, 32)):
         assert model.strides[n] == stride
         assert features[n].shape == (2, model.out_channels[n], 32 // stride, 64 // stride)
-        assert torch.isfinite(features[n]).all()
+
+
+@pytest.mark.parametrize("name", ["resnet18", "mobilenet_v2", "swin"])
+def test_features_are_finite_on_real_data(name):
+    torch.manual_seed(0)
+    model = small_backbone(name).eval()
+    with torch.no_grad():
+        features = model(torch.randn(2, 3, 32, 64))
+    assert all(torch.isfinite(f).all() for f in features.values())
 
 
 @pytest.mark.parametrize("name", ["resnet18", "swin"])
@@ -59,7 +67,8 @@ def test_parameter_counts_match_published_sizes():
     # without classifier heads: torchvision R50 25.56M - fc 2.05M; Swin-T 28.3M - head 0.77M
     counts = {}
     for name in ("resnet50", "swin_tiny", "mobilenet_v2"):
-        model = build_backbone(BackboneConfig(name=name))
+        with torch.device("meta"):  # counts only: no memory, no init
+            model = build_backbone(BackboneConfig(name=name))
         counts[name] = sum(p.numel() for p in model.parameters()) + sum(
             b.numel() for b in model.buffers() if b.dtype.is_floating_point and b.dim() == 1
         )

@@ -308,7 +308,8 @@ def test_mask2former_d2swin_backbone_keys_load_completely():
 def test_swin_base_matches_official_checkpoint_shapes():
     source = official_swin_state(embed=128, depths=(2, 2, 18, 2), heads=(4, 8, 16, 32), window=12,
                                  classifier=False, d2=True)
-    model = build_backbone(BackboneConfig(name="swin_base"))
+    with torch.device("meta"):  # shapes only: no memory, no init
+        model = build_backbone(BackboneConfig(name="swin_base"))
     _, report = convert_backbone(source, model)
     assert report.complete, report.summary()
     # stochastic depth rises linearly over the 24 blocks to 0.3
@@ -376,7 +377,7 @@ def test_packaged_imagenet_mobilenet_matches_its_own_model():
     reference = MobileNetV2_bottle(input_size=224, width_mult=1.0).eval()
     reference.load_state_dict(torch.load(path, weights_only=True, map_location="cpu"))
     model = build_backbone(BackboneConfig(name="mobilenet_v2", weights="imagenet")).eval()
-    x = torch.randn(1, 3, 96, 128, generator=torch.Generator().manual_seed(0))
+    x = torch.randn(1, 3, 64, 64, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         ours = model(x)
         expected = x

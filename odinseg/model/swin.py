@@ -231,7 +231,7 @@ class SwinTransformer(nn.Module):
     ) -> None:
         super().__init__()
         self.patch_embed = PatchEmbed(embed_dim)
-        drop_paths = torch.linspace(0, drop_path_rate, sum(depths)).tolist()
+        drop_paths = torch.linspace(0, drop_path_rate, sum(depths), device="cpu").tolist()
         self.layers = nn.ModuleList()
         self.out_channels: dict[str, int] = {}
         for index, (depth, heads) in enumerate(zip(depths, num_heads)):
