@@ -193,7 +193,7 @@ def _best(fn, repeats: int) -> float:
     return min(times)
 
 
-def bench_voxels(threads: int, repeats: int = 3) -> dict:
+def bench_voxels(threads: int, repeats: int) -> dict:
     import torch
 
     torch.set_num_threads(threads)
@@ -244,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--chunk-mib", type=int, default=128,
                         help="memory budget of one reference distance block")
     parser.add_argument("--skip-voxels", action="store_true")
+    parser.add_argument("--repeats", type=int, default=5, help="voxel timings: best of")
     parser.add_argument("--json", default=None, help="write the results here")
     args = parser.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",") if s]
@@ -252,7 +253,24 @@ def main(argv: list[str] | None = None) -> int:
 
     knn_rows = bench_knn(sizes, args.k, args.threads, args.brute_max_pairs,
                          args.chunk_mib * 2**20)
-    print(f"\nkNN k={args.k}, {args.threads} threads, CPU (torch {torch.__version__})")
+    if knn_rows:
+        print_knn_table(knn_rows, args.k, args.threads, torch.__version__)
+    results = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                           "threads": args.threads, "torch": torch.__version__},
+               "memory_measure": "peak RSS (VmHWM after reset) minus RSS before, fresh process",
+               "knn": knn_rows}
+    if not args.skip_voxels:
+        results["voxels"] = bench_voxels(args.threads, args.repeats)
+        print_voxel_table(results["voxels"])
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+        print(f"\nwrote {args.json}")
+    return 0
+
+
+def print_knn_table(knn_rows: list[dict], k: int, threads: int, version: str) -> None:
+    print(f"\nkNN k={k}, {threads} threads, CPU (torch {version})")
     print(f"{'N':>9} {'backend':>8} {'time s':>8} {'peak MiB':>9} {'B/(N k)':>8} "
           f"{'brute s':>9} {'brute MiB':>9} {'speedup':>8} {'same sets':>9}")
     for r in knn_rows:
@@ -270,33 +288,23 @@ def main(argv: list[str] | None = None) -> int:
         print("* brute force timed on a query subset and extrapolated linearly "
               "(brute_measured_queries in the JSON)")
 
-    results = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                           "threads": args.threads, "torch": torch.__version__},
-               "memory_measure": "peak RSS (VmHWM after reset) minus RSS before, fresh process",
-               "knn": knn_rows}
-    if not args.skip_voxels:
-        vox = bench_voxels(args.threads)
-        results["voxels"] = vox
-        print(f"\nvoxel pooling: {vox['points']} points ({vox['valid_points']} valid) -> "
-              f"{vox['voxels']} voxels of 2 cm, {vox['channels']} channels")
-        pairs = [("unproject (stride 4)", "unproject_s", None),
-                 ("voxelize", "voxelize_s", "voxelize_unique_dim0_s"),
-                 ("scatter_mean fwd", "scatter_mean_s", "scatter_reduce_mean_s"),
-                 ("scatter_mean fwd+bwd", "scatter_mean_fwd_bwd_s",
-                  "scatter_reduce_mean_fwd_bwd_s")]
-        print(f"{'op':>22} {'ours ms':>9} {'baseline ms':>12} {'ratio':>7}  baseline")
-        for name, ours, base in pairs:
-            if base is None:
-                print(f"{name:>22} {vox[ours] * 1e3:>9.1f}")
-                continue
-            label = "unique(dim=0)" if base.startswith("voxelize") else "scatter_reduce mean"
-            print(f"{name:>22} {vox[ours] * 1e3:>9.1f} {vox[base] * 1e3:>12.1f} "
-                  f"{vox[base] / vox[ours]:>6.1f}x  {label}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=2)
-        print(f"\nwrote {args.json}")
-    return 0
+
+def print_voxel_table(vox: dict) -> None:
+    print(f"\nvoxel pooling: {vox['points']} points ({vox['valid_points']} valid) -> "
+          f"{vox['voxels']} voxels of 2 cm, {vox['channels']} channels")
+    pairs = [("unproject (stride 4)", "unproject_s", None, ""),
+             ("voxelize", "voxelize_s", "voxelize_unique_dim0_s", "unique(dim=0)"),
+             ("scatter_mean fwd", "scatter_mean_s", "scatter_reduce_mean_s",
+              "scatter_reduce mean"),
+             ("scatter_mean fwd+bwd", "scatter_mean_fwd_bwd_s",
+              "scatter_reduce_mean_fwd_bwd_s", "scatter_reduce mean")]
+    print(f"{'op':>22} {'ours ms':>9} {'baseline ms':>12} {'ratio':>7}  baseline")
+    for name, ours, base, label in pairs:
+        if base is None:
+            print(f"{name:>22} {vox[ours] * 1e3:>9.1f}")
+            continue
+        print(f"{name:>22} {vox[ours] * 1e3:>9.1f} {vox[base] * 1e3:>12.1f} "
+              f"{vox[base] / vox[ours]:>6.1f}x  {label}")
 
 
 if __name__ == "__main__":

@@ -118,3 +118,18 @@ def test_segment_gradcheck_and_errors():
         segment_mean(feats[:4], ids)
     with pytest.raises(InputError, match="inverse"):
         segment_broadcast(pooled[:, :2], inverse)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    src, feats, dst = random_case(17, n=500, m=300, c=16)
+    so, do = torch.tensor([0, 200, 500]), torch.tensor([0, 100, 300])
+    cpu = interpolate_idw(src, feats, dst, 8, src_offsets=so, dst_offsets=do)
+    cuda = interpolate_idw(src.cuda(), feats.cuda(), dst.cuda(), 8, src_offsets=so.cuda(),
+                           dst_offsets=do.cuda())
+    torch.testing.assert_close(cuda.cpu(), cpu)
+    ids = torch.randint(0, 40, (500,), generator=torch.Generator().manual_seed(18))
+    pooled, inverse = segment_mean(feats, ids)
+    pooled_cuda, inverse_cuda = segment_mean(feats.cuda(), ids.cuda())
+    assert torch.equal(inverse, inverse_cuda.cpu())
+    torch.testing.assert_close(pooled_cuda.cpu(), pooled)

@@ -122,3 +122,16 @@ def test_scatter_mean_errors():
         scatter_mean(values, torch.tensor([0, 1]), 3)
     with pytest.raises(InputError, match="values"):
         scatter_mean(torch.zeros(3, 2, dtype=torch.int64), torch.tensor([0, 1, 2]), 3)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    g = torch.Generator().manual_seed(6)
+    xyz = torch.rand(2000, 3, generator=g) * 2
+    valid = torch.rand(2000, generator=g) > 0.1
+    values = torch.randn(2000, 8, generator=g)
+    index, num = voxelize(xyz, 0.1, valid)
+    index_cuda, num_cuda = voxelize(xyz.cuda(), 0.1, valid.cuda())
+    assert num == num_cuda and torch.equal(index, index_cuda.cpu())
+    torch.testing.assert_close(scatter_mean(values.cuda(), index_cuda, num).cpu(),
+                               scatter_mean(values, index, num))
