@@ -16,7 +16,13 @@ import odinseg
 from odinseg.data.classes import scannet20
 from odinseg.data.scene import Scene
 from odinseg.errors import InputError
-from odinseg.inference.api import Segmenter, _merge_passes, load_model, save_model
+from odinseg.inference.api import (
+    Segmenter,
+    _merge_passes,
+    export_checkpoint,
+    load_model,
+    save_model,
+)
 from odinseg.inference.streaming import StreamingSegmenter
 from odinseg.inference.targets import sensor_cloud
 from odinseg.model.batch import ImageBatch, SceneBatch
@@ -215,3 +221,16 @@ def test_checkpoint_errors_are_one_line(tmp_path, checkpoint):
         load_model(broken, **NATIVE).segment_image(torch.zeros(3, 32, 32, dtype=torch.uint8))
     with pytest.raises(InputError, match="not a Segmenter option"):
         load_model(checkpoint, views_per_pas=3)
+
+
+def test_export_checkpoint_writes_a_shippable_folder(tmp_path, checkpoint, segmenter):
+    shipped = export_checkpoint(checkpoint, tmp_path / "shipped", short_edge=120, views_per_pass=12)
+    assert sorted(p.name for p in shipped.iterdir()) == ["classes.json", "config.yaml", "inference.yaml",
+                                                         "model.safetensors"]
+    loaded = load_model(shipped)
+    assert loaded.config.short_edge == 120 and loaded.config.views_per_pass == 12
+    assert load_model(shipped, short_edge=None).config.short_edge is None  # explicit options win
+    for name, tensor in loaded.model.state_dict().items():
+        assert torch.equal(tensor, segmenter.model.state_dict()[name])
+    with pytest.raises(InputError, match="no trained weights"):
+        export_checkpoint("odin_tiny", tmp_path / "x")

@@ -167,13 +167,21 @@ def test_console_entry_exit_code(tmp_path, checkpoint):
 @pytest.mark.slow
 def test_demo_scores_match_odinseg_eval(tmp_path, checkpoint, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--checkpoint", str(checkpoint), "--frames", "6"]) == 0
+    out.mkdir()
+    (out / "metrics.json").write_text("{}")  # a previous demo: replaced without --overwrite
+    (out / "old.txt").write_text("x")
+    assert main(["demo", "--out", str(out), "--checkpoint", str(checkpoint), "--frames", "4",
+                 "--height", "48", "--width", "64", "--scenes", "2"]) == 0
     printed = capsys.readouterr().out
     assert "AP " in printed and "mIoU" in printed and f"viewer: {(out / 'viewer.html').resolve()}" in printed
+    assert not (out / "old.txt").exists() and (out / "overlays").is_dir()
     metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["scene_ids"] == ["scene0000_00", "scene0001_00"]
+    assert sorted(p.name for p in (out / "ground_truth" / "instance").iterdir()) == \
+        ["scene0000_00.txt", "scene0001_00.txt"]
     result = tmp_path / "eval.json"
     assert main(["eval", "--task", "instance", "--benchmark", "scannet", "--pred", str(out / "scannet" / "instance"),
                  "--gt", str(out / "ground_truth" / "instance"), "--json", str(result)]) == 0
-    assert json.loads(result.read_text())["all_ap_50%"] == metrics["instance"]["all_ap_50%"]
-    # a second demo into the same folder replaces it
-    assert main(["demo", "--out", str(out), "--checkpoint", str(checkpoint), "--frames", "6"]) == 0
+    evaluated = json.loads(result.read_text())
+    for key in ("all_ap", "all_ap_50%", "all_ap_25%"):
+        assert evaluated[key] == metrics["instance"][key]

@@ -391,3 +391,23 @@ def save_model(model: torch.nn.Module, config, classes: ClassList, folder: str |
     save_config(config, folder / "config.yaml")
     (folder / "classes.json").write_text(json.dumps(classes.to_json(), indent=1) + "\n", encoding="utf-8")
     return folder
+
+
+def export_checkpoint(source: str | Path, destination: str | Path, *, half: bool = True,
+                      **inference_options) -> Path:
+    """Copy a checkpoint folder (e.g. a training run's ``RUN/checkpoints/step_<N>``) into a
+    shippable one: weights in fp16 (``half``), config.yaml, classes.json and, when
+    ``inference_options`` (SegmenterConfig fields) are given, an ``inference.yaml`` that
+    ``load_model`` uses as defaults. Returns the destination folder."""
+    from odinseg.config import config_to_dict, save_config
+
+    model, classes, folder = build_model(source)
+    if folder is None:
+        raise InputError(f"{source}: a preset has no trained weights to export")
+    unknown = sorted(set(inference_options) - set(config_to_dict(SegmenterConfig())))
+    if unknown:
+        raise InputError(f"{unknown[0]}: not a Segmenter option")
+    destination = save_model(model, model.config, classes, destination, half=half)
+    if inference_options:
+        save_config(SegmenterConfig(**inference_options), destination / INFERENCE_FILE)
+    return destination

@@ -22,8 +22,11 @@ DEMO_MARKER = "metrics.json"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="odinseg_demo", metavar="OUT",
                         help="output folder (default ./odinseg_demo; a previous demo there is replaced)")
-    parser.add_argument("--scene", type=int, default=0, metavar="I", help="which demo scene (default 0)")
-    parser.add_argument("--frames", type=int, default=24, metavar="F", help="views to render (default 24)")
+    parser.add_argument("--scene", type=int, default=0, metavar="I", help="first demo scene (default 0)")
+    parser.add_argument("--scenes", type=int, default=1, metavar="N",
+                        help="evaluate N held-out scenes (I .. I+N-1) and print per-class tables; "
+                             "pictures are drawn for the first (default 1)")
+    parser.add_argument("--frames", type=int, default=24, metavar="F", help="views per scene (default 24)")
     parser.add_argument("--height", type=int, default=120, help="view height in pixels (default 120)")
     parser.add_argument("--width", type=int, default=160, help="view width in pixels (default 160)")
     add_model_arguments(parser)
@@ -38,19 +41,28 @@ def ground_truth(scene):
     return np.where(instance > 0, semantic * 1000 + instance, 0), semantic
 
 
-def score_result(result, scene) -> dict:
-    """ScanNet instance AP and semantic IoU of ``result`` against the scene's vertex labels."""
-    from odinseg.evaluation import evaluate_instances, evaluate_semantic, scannet_benchmark
+class DemoScores:
+    """Accumulates what scoring needs per scene (masks, labels, scores, GT), not the scenes."""
 
-    instance_gt, semantic_gt = ground_truth(scene)
-    benchmark = scannet_benchmark()
-    preds = [(mask, int(label), float(score))
-             for mask, label, score in zip(result.masks.numpy(), result.label_ids.tolist(),
-                                           result.scores.tolist())]
-    instance = evaluate_instances({scene.scene_id: preds}, {scene.scene_id: instance_gt}, benchmark)
-    semantic = evaluate_semantic({scene.scene_id: result.semantic.numpy()}, {scene.scene_id: semantic_gt},
-                                 benchmark)
-    return {"instance": instance, "semantic": semantic}
+    def __init__(self) -> None:
+        self.preds: dict = {}
+        self.instance_gts: dict = {}
+        self.semantic_preds: dict = {}
+        self.semantic_gts: dict = {}
+
+    def add(self, result, scene) -> None:
+        sid = scene.scene_id
+        self.instance_gts[sid], self.semantic_gts[sid] = ground_truth(scene)
+        self.preds[sid] = [(mask, int(label), float(score)) for mask, label, score
+                           in zip(result.masks.numpy(), result.label_ids.tolist(), result.scores.tolist())]
+        self.semantic_preds[sid] = result.semantic.numpy()
+
+    def result(self) -> dict:
+        from odinseg.evaluation import evaluate_instances, evaluate_semantic, scannet_benchmark
+
+        benchmark = scannet_benchmark()
+        return {"instance": evaluate_instances(self.preds, self.instance_gts, benchmark),
+                "semantic": evaluate_semantic(self.semantic_preds, self.semantic_gts, benchmark)}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -60,30 +72,48 @@ def run(args: argparse.Namespace) -> int:
 
     from odinseg.data.scannet import write_benchmark_gt
     from odinseg.data.synthetic import SynthConfig, generate
+    from odinseg.errors import InputError
     from odinseg.evaluation import write_results_json
+    from odinseg.evaluation.report import format_instance_table, format_semantic_table
     from odinseg.inference.api import resolve_checkpoint
     from odinseg.inference.cli import load_segmenter, staged_output, summarize_scene
-    from odinseg.inference.outputs import write_scene_outputs
+    from odinseg.inference.outputs import write_scene_outputs, write_submission
 
     resolve_checkpoint(args.checkpoint)
+    if args.scenes < 1 or args.scene < 0:
+        raise InputError("--scene / --scenes: expected a scene index >= 0 and a count >= 1")
     out = Path(args.out)
     overwrite = args.overwrite or (out / DEMO_MARKER).is_file()
     config = SynthConfig(num_frames=args.frames, height=args.height, width=args.width)
+    scores, scene_ids = DemoScores(), []
     with staged_output(out, overwrite=overwrite) as staging:
-        with tqdm(total=args.frames, desc="rendering demo scene", unit="view", disable=None) as bar:
-            scene = generate(args.scene, DEMO_SEED, config, progress=bar.update).scene
         segmenter = load_segmenter(args)
-        result = segmenter.segment_scene(scene, progress=True)
-        metrics = score_result(result, scene)
-        write_scene_outputs(result, scene.rgb, staging, min_score=args.min_score, max_overlays=args.max_overlays)
-        write_benchmark_gt(scene, staging / "ground_truth" / "instance" / f"{scene.scene_id}.txt",
-                           staging / "ground_truth" / "semantic" / f"{scene.scene_id}.txt")
-        write_results_json(staging / DEMO_MARKER, {**metrics, "scene_id": scene.scene_id, "seed": DEMO_SEED,
-                                                  "frames": args.frames, "size": [args.height, args.width]})
+        for n, index in enumerate(range(args.scene, args.scene + args.scenes)):
+            with tqdm(total=args.frames, desc=f"rendering demo scene {index}", unit="view", disable=None) as bar:
+                scene = generate(index, DEMO_SEED, config, progress=bar.update).scene
+            result = segmenter.segment_scene(scene, progress=True)
+            if n == 0:
+                write_scene_outputs(result, scene.rgb, staging, min_score=args.min_score,
+                                    max_overlays=args.max_overlays)
+                print("\n".join(summarize_scene(result, args.min_score)))
+            else:
+                write_submission(result, staging / "scannet")
+            write_benchmark_gt(scene, staging / "ground_truth" / "instance" / f"{scene.scene_id}.txt",
+                               staging / "ground_truth" / "semantic" / f"{scene.scene_id}.txt")
+            scores.add(result, scene)
+            scene_ids.append(scene.scene_id)
+        metrics = scores.result()
+        write_results_json(staging / DEMO_MARKER, {
+            **metrics, "scene_ids": scene_ids, "seed": DEMO_SEED,
+            "frames": args.frames, "size": [args.height, args.width],
+            "checkpoint": str(args.checkpoint or "shipped")})
     instance, semantic = metrics["instance"], metrics["semantic"]
-    print("\n".join(summarize_scene(result, args.min_score)))
+    if args.scenes > 1:
+        print(format_instance_table(instance))
+        print(format_semantic_table(semantic))
+    what = scene_ids[0] if args.scenes == 1 else f"{args.scenes} scenes"
     print(f"AP {instance['all_ap']:.3f}  AP50 {instance['all_ap_50%']:.3f}  AP25 {instance['all_ap_25%']:.3f}  "
-          f"mIoU {semantic['miou']:.3f}   (ScanNet protocol, {scene.scene_id} of demo seed {DEMO_SEED})")
+          f"mIoU {semantic['miou']:.3f}   (ScanNet protocol, {what} of demo seed {DEMO_SEED})")
     print(f"wrote {out}/ (PLY clouds, predictions.json, overlays/, scannet/, ground_truth/, metrics.json)")
     print(f"viewer: {(out / 'viewer.html').resolve()}")
     return 0
