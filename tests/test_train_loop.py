@@ -74,3 +74,47 @@ def test_cli_errors_are_one_line(data, tmp_path, capsys):
     assert "data root: not set" in capsys.readouterr().err
     assert main(["train", "--config", str(good), "--out", str(tmp_path / "r"), "--data", str(tmp_path / "nope")]) == 2
     assert "not a folder" in capsys.readouterr().err
+
+
+def test_shipped_configs_load():
+    from pathlib import Path
+
+    from odinseg.train.data import class_list
+    from odinseg.train.experiment import build_model_config
+
+    configs = sorted((Path(__file__).parents[1] / "configs").glob("*.yaml"))
+    assert {c.stem for c in configs} >= {"odin_tiny_synthetic", "odin_r50_scannet", "odin_swin_b_scannet",
+                                          "odin_swin_b_scannet200"}
+    for path in configs:
+        config = load_experiment(path)
+        model = build_model_config(config, len(class_list(config.data.classes)))
+        assert model.num_classes == len(class_list(config.data.classes))
+    r50 = load_experiment(configs[[c.stem for c in configs].index("odin_r50_scannet")])
+    assert (r50.data.num_frames, r50.optim.lr_drops, r50.augment.crop_size) == (25, (32000,), 256)
+    with pytest.raises(InputError, match="unknown model preset 'odin_big'"):
+        build_model_config(load_experiment(None, ["preset=odin_big"]), 20)
+    with pytest.raises(InputError, match="unknown config key 'model.decoder.layerz'"):
+        build_model_config(load_experiment(None, ["model.decoder.layerz=3"]), 20)
+
+
+def test_init_weights_copies_matching_tensors(tmp_path):
+    import torch
+    from _train_fixtures import StandIn
+    from safetensors.torch import save_file
+
+    from odinseg.train.loop import initialise_from
+
+    source = StandIn()
+    weights = {k: v for k, v in source.state_dict().items() if not k.startswith("heads.")}
+    weights["extra.weight"] = torch.zeros(2)
+    save_file(weights, str(tmp_path / "w.safetensors"))
+    target = StandIn()
+    assert initialise_from(target, tmp_path / "w.safetensors") == len(weights) - 1
+    assert torch.equal(target.query_feat.weight, source.query_feat.weight)
+    assert not torch.equal(target.heads[0].weight, source.heads[0].weight)
+    save_file({"other": torch.zeros(1)}, str(tmp_path / "x.safetensors"))
+    with pytest.raises(InputError, match="no tensor matches this model"):
+        initialise_from(target, tmp_path / "x.safetensors")
+    (tmp_path / "bad.safetensors").write_bytes(b"garbage")
+    with pytest.raises(InputError, match="not a readable safetensors file"):
+        initialise_from(target, tmp_path / "bad.safetensors")

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from odinseg.data.scene import Scene, resize_image, resize_intrinsics
-from odinseg.geometry import knn, unproject
+from odinseg.geometry import unproject
 
 GRAY_WEIGHTS = (0.2989, 0.587, 0.114)  # ITU-R 601 luma, as torchvision
 
@@ -236,12 +236,16 @@ def restrict_targets(scene: Scene, radius: float, stride: int = 4) -> Scene:
     """
     if scene.points is None or radius <= 0:
         return scene
+    from scipy.spatial import cKDTree
+
     xyz, valid = unproject(scene.depth, scene.intrinsics, scene.cam_to_world, stride=stride)
-    sensor = xyz[valid]  # [N,3]
+    sensor = xyz[valid].to(torch.float64).numpy()  # [N,3]
     if sensor.shape[0] == 0:
         return scene
-    distances, _ = knn(scene.points, sensor.to(scene.points.dtype), 1)
-    keep = distances[:, 0] <= radius
+    # exact nearest-neighbour distance, searched only up to the radius (scipy's k-d tree)
+    distances, _ = cKDTree(sensor).query(scene.points.to(torch.float64).numpy(), k=1,
+                                         distance_upper_bound=radius * (1 + 1e-9))
+    keep = torch.from_numpy(distances <= radius)
     if not bool(keep.any()):
         return scene
     return select_points(scene, keep)

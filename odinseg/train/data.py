@@ -38,9 +38,10 @@ from odinseg.train.distributed import SampleKey
 class DataConfig:
     """Where the scenes are and how samples are drawn from them.
 
-    Splits: ``<root>/<split>.txt`` lists scene folder names (one per line; ScanNet's
-    ``scannetv2_train.txt`` style), else ``<root>/<split>/`` holds the scene folders, else
-    every scene folder directly in ``<root>`` is used.
+    Splits: ``<root>/<split>.txt`` or ``<root>/splits/<split>.txt`` lists scene folder names
+    (one per line; ScanNet's ``scannetv2_train.txt``, ``odinseg synth``'s ``splits/``), else
+    ``<root>/<split>/`` holds the scene folders, else every scene folder directly in
+    ``<root>`` is used.
     """
 
     root: str = ""
@@ -53,6 +54,7 @@ class DataConfig:
     batch_size: int = 6  # 3D samples per process and step
     image_size: tuple[int, int] | None = None  # (H, W) frames are read at (None: depth size)
     frame_stride: int = 1  # read every n-th frame of the export
+    label_column: str = "nyu40id"  # label-tsv column of the class ids ("id" for ScanNet200)
     inpaint_depth: bool = False
     use_segments: bool = True
     num_workers: int = 1
@@ -108,8 +110,9 @@ def list_scenes(root: str | Path, split: str) -> list[Path]:
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"data root {root}: not a folder")
-    listing = root / f"{split}.txt"
-    if split and listing.is_file():
+    listings = [root / f"{split}.txt", root / "splits" / f"{split}.txt"] if split else []
+    listing = next((path for path in listings if path.is_file()), None)
+    if listing is not None:
         names = [line.strip() for line in listing.read_text().splitlines() if line.strip()]
         folders = [root / name for name in names]
         missing = [f for f in folders if not _is_scene_folder(f)]
@@ -121,6 +124,13 @@ def list_scenes(root: str | Path, split: str) -> list[Path]:
     if not folders:
         raise InputError(f"data root {base}: no scene folders (expected <scene>/color, <scene>/pose, ...)")
     return folders
+
+
+def has_split(root: str | Path, split: str) -> bool:
+    """Whether ``root`` defines ``split`` (a listing file or a sub-folder)."""
+    root = Path(root)
+    return bool(split) and any(path.exists() for path in (
+        root / f"{split}.txt", root / "splits" / f"{split}.txt", root / split))
 
 
 def sample_frame_indices(num_available: int, num_frames: int, max_stride: int,
@@ -148,26 +158,21 @@ def instance_targets_3d(scene: Scene, classes: ClassList) -> Targets:
     """Targets of a scene's target points: one per instance whose label is in ``classes``.
 
     Needs ``instance_points`` and ``semantic_points``. An instance's class is the most common
-    semantic label of its points; points of void instances get -1.
+    semantic label of its points (ties: the smallest label); points of void instances get -1.
     """
     if scene.instance_points is None or scene.semantic_points is None:
         raise InputError(f"scene {scene.scene_id!r}: training needs per-point instance and semantic "
                          "labels (mesh, segments and aggregation files)")
-    instance = scene.instance_points
+    ids, inverse = torch.unique(scene.instance_points, return_inverse=True)  # [I], [M]
     semantic = scene.semantic_points
-    lookup = _label_lookup(classes, int(semantic.max()) + 1)
-    ids, inverse = torch.unique(instance, return_inverse=True)
-    target_classes, remap = [], torch.full((len(ids),), -1, dtype=torch.int64)
-    for j, instance_id in enumerate(ids.tolist()):
-        if instance_id == 0:
-            continue
-        labels = semantic[inverse == j]
-        label = int(torch.mode(labels).values)
-        model_class = int(lookup[label])
-        if model_class >= 0:
-            remap[j] = len(target_classes)
-            target_classes.append(model_class)
-    return Targets(classes=torch.tensor(target_classes, dtype=torch.int64), point_instance=remap[inverse])
+    num_labels = int(semantic.max()) + 1
+    counts = torch.bincount(inverse * num_labels + semantic, minlength=len(ids) * num_labels)
+    labels = counts.view(len(ids), num_labels).argmax(1)  # [I] most common label per instance
+    model_class = _label_lookup(classes, num_labels)[labels]  # [I], -1 = not a class
+    keep = (ids > 0) & (model_class >= 0)
+    remap = torch.full((len(ids),), -1, dtype=torch.int64)
+    remap[keep] = torch.arange(int(keep.sum()))
+    return Targets(classes=model_class[keep], point_instance=remap[inverse])
 
 
 def _label_lookup(classes: ClassList, size: int) -> torch.Tensor:
@@ -215,7 +220,8 @@ class _SceneCache:
 
         scene = read_scannet_scene(self.folders[index], frame_stride=self.config.frame_stride,
                                    image_size=self.config.image_size,
-                                   inpaint_depth=self.config.inpaint_depth, load_mesh=self.load_mesh)
+                                   inpaint_depth=self.config.inpaint_depth, load_mesh=self.load_mesh,
+                                   label_column=self.config.label_column)
         if self.config.cache_scenes > 0:
             self._cache[index] = scene
             while len(self._cache) > self.config.cache_scenes:

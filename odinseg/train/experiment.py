@@ -45,6 +45,7 @@ class LoopConfig:
     val_every: int = 0  # 0: validate only at the end (when validation scenes exist)
     validate: bool = True
     tensorboard: bool = True  # when the tensorboard package is installed
+    init_weights: str = ""  # fresh runs: start from this checkpoint folder / .safetensors (by name)
 
 
 @dataclass

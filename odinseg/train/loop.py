@@ -41,6 +41,7 @@ from odinseg.train.data import (
     TrainBatch,
     class_list,
     collate,
+    has_split,
     list_scenes,
 )
 from odinseg.train.distributed import (
@@ -192,6 +193,38 @@ def plot_curves(metrics_path: Path, out_path: Path) -> Path | None:
     return out_path
 
 
+def initialise_from(model: torch.nn.Module, path: str | Path) -> int:
+    """Copy the weights of a checkpoint folder or ``.safetensors`` file whose names and shapes
+    match ``model`` (e.g. 2D-pretrained weights into a model with new 3D layers); returns how
+    many tensors were copied. Nothing matching is an error."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    file = path / "model.safetensors" if path.is_dir() else path
+    if not file.is_file():
+        raise InputError(f"train.init_weights {path}: no model.safetensors found")
+    try:
+        weights = load_file(str(file))
+    except (SafetensorError, OSError) as error:
+        raise InputError(f"train.init_weights {file}: not a readable safetensors file ({error})") from None
+    own = model.state_dict()
+    matching = {name: tensor for name, tensor in weights.items()
+                if name in own and tuple(tensor.shape) == tuple(own[name].shape)}
+    if not matching:
+        raise InputError(f"train.init_weights {file}: no tensor matches this model by name and shape")
+    skipped = sorted(set(weights) - set(matching))
+    missing = sorted(set(own) - set(matching))
+    if skipped:
+        log.warning("init_weights: %d tensors do not fit the model (e.g. %s)", len(skipped), skipped[0])
+    if missing:
+        log.info("init_weights: %d model tensors keep their initialisation (e.g. %s)", len(missing), missing[0])
+    with torch.no_grad():
+        for name, tensor in matching.items():
+            own[name].copy_(tensor.to(own[name].dtype))
+    return len(matching)
+
+
 # ----------------------------------------------------------------------------- validation
 
 
@@ -212,7 +245,8 @@ def validate(model: torch.nn.Module, folders: list[Path], classes: ClassList, co
     model.eval()
     for folder in folders:
         scene = read_scannet_scene(folder, frame_stride=config.data.frame_stride,
-                                   image_size=config.data.image_size, inpaint_depth=config.data.inpaint_depth)
+                                   image_size=config.data.image_size, inpaint_depth=config.data.inpaint_depth,
+                                   label_column=config.data.label_column)
         if config.data.val_max_frames is not None and scene.num_views > config.data.val_max_frames:
             keep = np.linspace(0, scene.num_views - 1, config.data.val_max_frames).round().astype(np.int64)
             scene = scene.select_views(torch.from_numpy(keep))
@@ -333,6 +367,9 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
 
     step, consumed = 0, {"3d": 0, "2d": 0}
     checkpoint = ckpt.latest_checkpoint(run_dir) if resume else None
+    if checkpoint is None and loop.init_weights:
+        loaded_names = initialise_from(model, loop.init_weights)
+        log.info("initialised %d tensors from %s", loaded_names, loop.init_weights)
     if checkpoint is not None:
         loaded = ckpt.load_checkpoint(checkpoint)
         ckpt.check_model_state(checkpoint, loaded.model_state, model)
@@ -481,9 +518,7 @@ def dataclass_like(value: Any) -> bool:
 
 
 def _validation_folders(config: ExperimentConfig) -> list[Path]:
-    root = Path(config.data.root)
-    split = config.data.val_split
-    if not split or not ((root / f"{split}.txt").is_file() or (root / split).is_dir()):
+    if not has_split(config.data.root, config.data.val_split):
         return []
-    folders = list_scenes(root, split)
+    folders = list_scenes(config.data.root, config.data.val_split)
     return folders[: config.data.val_max_scenes] if config.data.val_max_scenes else folders
