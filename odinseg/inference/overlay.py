@@ -8,6 +8,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from PIL import Image, ImageDraw
 
 from odinseg.inference.palette import instance_colors
 
@@ -27,13 +28,15 @@ def write_png(path: str | Path, image: np.ndarray) -> Path:
     return path
 
 
-def _text(canvas: np.ndarray, text: str, origin: tuple[int, int], scale: float,
-          color=(255, 255, 255)) -> None:
+def _font(size: int):
+    from PIL import ImageFont
+
+    return ImageFont.load_default(size=size)
+
+
+def _text(draw, xy: tuple[int, int], text: str, font) -> None:
     """White text with a dark outline, readable on any background."""
-    thickness = max(1, round(scale * 2))
-    cv2.putText(canvas, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thickness + 2,
-                cv2.LINE_AA)
-    cv2.putText(canvas, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, color, thickness, cv2.LINE_AA)
+    draw.text(xy, text, font=font, fill=(255, 255, 255), stroke_width=2, stroke_fill=(0, 0, 0))
 
 
 def draw_instances(image: np.ndarray, instance_map: np.ndarray, captions: list[str], *,
@@ -60,29 +63,35 @@ def draw_instances(image: np.ndarray, instance_map: np.ndarray, captions: list[s
     tint = colors[np.clip(instance_map, 0, None)].astype(np.float32) if num_instances else canvas
     canvas[inside] = (1 - MASK_ALPHA) * canvas[inside] + MASK_ALPHA * tint[inside]
     canvas = canvas.round().astype(np.uint8)
-    scale = max(0.4, width / 1200)
     line = max(1, round(width / 400))
+    anchors = []
     for k in present:
         mask = (instance_map == k).astype(np.uint8)
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(canvas, contours, -1, tuple(int(c) for c in colors[k]), line, cv2.LINE_AA)
         # caption at the mask's most interior pixel
         distance = cv2.distanceTransform(np.pad(mask, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
-        row, col = np.unravel_index(int(distance.argmax()), distance.shape)
-        text = f"{k + 1} {captions[k]}"
-        (text_w, text_h), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-        x = int(np.clip(col - text_w // 2, 0, max(0, width - text_w)))
-        y = int(np.clip(row + text_h // 2, text_h, height - 2))
-        _text(canvas, text, (x, y), scale)
+        anchors.append(np.unravel_index(int(distance.argmax()), distance.shape))
     legend = np.full((height, LEGEND_WIDTH, 3), 32, dtype=np.uint8)
     row_h = 22
-    _text(legend, f"{len(present)} instances", (8, 18), 0.5)
     rows = max(1, (height - 30) // row_h)
     shown = present if len(present) <= rows else present[:rows - 1]
     for i, k in enumerate(shown):
         top = 28 + i * row_h
         cv2.rectangle(legend, (8, top), (26, top + 16), tuple(int(c) for c in colors[k]), -1)
-        _text(legend, f"{k + 1} {captions[k]}"[:26], (32, top + 13), 0.45)
+    picture = Image.fromarray(np.concatenate([canvas, legend], axis=1))
+    draw = ImageDraw.Draw(picture)
+    font = _font(max(12, width // 45))
+    for k, (row, col) in zip(present, anchors):
+        text = f"{k + 1} {captions[k]}"
+        left, top, right, bottom = draw.textbbox((0, 0), text, font=font, stroke_width=2)
+        x = int(np.clip(col - (right - left) // 2, 0, max(0, width - (right - left))))
+        y = int(np.clip(row - (bottom - top) // 2, 0, max(0, height - (bottom - top))))
+        _text(draw, (x, y), text, font)
+    small = _font(13)
+    _text(draw, (width + 8, 6), f"{len(present)} instances", small)
+    for i, k in enumerate(shown):
+        _text(draw, (width + 32, 28 + i * row_h + 1), f"{k + 1} {captions[k]}"[:28], small)
     if len(shown) < len(present):
-        _text(legend, f"+{len(present) - len(shown)} more", (32, 28 + len(shown) * row_h + 13), 0.45)
-    return np.concatenate([canvas, legend], axis=1)
+        _text(draw, (width + 32, 28 + len(shown) * row_h + 1), f"+{len(present) - len(shown)} more", small)
+    return np.asarray(picture)
