@@ -108,7 +108,8 @@ def test_pixel_to_point_is_the_nearest_target():
     query = xyz[valid][::7]
     _, index = knn_brute_force(query, points, 1, torch.zeros(len(query), dtype=torch.int64),
                                torch.zeros(len(points), dtype=torch.int64), torch.float32)
-    torch.testing.assert_close(pixel[valid][::7], index[:, 0])
+    assert pixel.dtype == torch.int32
+    torch.testing.assert_close(pixel[valid][::7].long(), index[:, 0])
     far = pixel_to_point(depth, K, poses, points + 10.0, max_distance=0.05)
     assert (far == -1).all()
 

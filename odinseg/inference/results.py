@@ -32,7 +32,7 @@ class SceneInstances:
 
     points [M,3] float32, masks [K,M] bool, label_ids [K] int64 (dataset label ids, NYU40),
     scores [K] float32 (descending), semantic [M] int64 (label id per point), colors [M,3]
-    uint8 or None, pixel_points [V,H,W] int64 (the target point each pixel of view v sees,
+    uint8 or None, pixel_points [V,H,W] int32 (the target point each pixel of view v sees,
     -1 where it sees none: the per-frame 2D masks are ``masks[:, pixel_points[v]]``),
     frame_ids [V] (dataset frame numbers).
     """
@@ -101,12 +101,12 @@ class SceneInstances:
         """[H,W] int64: index of the instance each pixel of view ``view`` shows, -1 none."""
         pixel = self._pixel_points(view)
         per_point = self.point_instance(min_score)
-        return torch.where(pixel >= 0, per_point[pixel.clamp_min(0)], torch.full_like(pixel, -1))
+        return torch.where(pixel >= 0, per_point[pixel.clamp_min(0)], -1)
 
     def frame_semantic(self, view: int) -> torch.Tensor:
         """[H,W] int64: the label id each pixel of view ``view`` shows (0 = none)."""
         pixel = self._pixel_points(view)
-        return torch.where(pixel >= 0, self.semantic[pixel.clamp_min(0)], torch.zeros_like(pixel))
+        return torch.where(pixel >= 0, self.semantic[pixel.clamp_min(0)], 0)
 
     def _pixel_points(self, view: int) -> torch.Tensor:
         if self.pixel_points is None:

@@ -143,10 +143,10 @@ def estimate_normals(points: torch.Tensor, k: int = 16) -> torch.Tensor:
 def pixel_to_point(depth: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                    points: torch.Tensor, *, max_distance: float = PIXEL_MATCH_DISTANCE,
                    views_per_chunk: int = 8) -> torch.Tensor:
-    """The target point each pixel sees: [V,H,W] int64, -1 for pixels without depth or whose
+    """The target point each pixel sees: [V,H,W] int32, -1 for pixels without depth or whose
     3D point has no target point within ``max_distance``. depth [V,H,W], intrinsics [V,3,3],
     cam_to_world [V,4,4], points [M,3]."""
-    out = torch.full(depth.shape, -1, dtype=torch.int64)
+    out = torch.full(depth.shape, -1, dtype=torch.int32)  # int32: a long scan has many pixels
     reference = points.to(torch.float32)
     for v in range(0, depth.shape[0], views_per_chunk):
         xyz, valid = unproject(depth[v:v + views_per_chunk], intrinsics[v:v + views_per_chunk],
@@ -157,5 +157,5 @@ def pixel_to_point(depth: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: 
         distance, index = knn(query, reference, 1)
         nearest = torch.where(distance[:, 0] <= max_distance, index[:, 0], torch.full_like(index[:, 0], -1))
         chunk = out[v:v + views_per_chunk]
-        chunk[valid] = nearest
+        chunk[valid] = nearest.to(torch.int32)
     return out
