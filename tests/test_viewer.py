@@ -8,6 +8,7 @@ apt-get when it is missing and skips (with the reason) only when that is impossi
 from __future__ import annotations
 
 import base64
+import dataclasses
 import json
 import os
 import re
@@ -123,12 +124,13 @@ def embedded_data(html: str) -> dict:
 
 
 def test_page_is_self_contained_and_data_round_trips(tmp_path):
-    result = toy_result()
+    result = dataclasses.replace(toy_result(), scene_id="scene</script><b>&x")
     path = write_viewer(result, tmp_path / "viewer.html")
     html = path.read_text(encoding="utf-8")
     for needle in ("http://", "https://", "<link", " src=", "@import", "url("):
         assert needle not in html, f"viewer references an external resource: {needle!r}"
     data = embedded_data(html)
+    assert data["scene_id"] == "scene</script><b>&x"  # escaped, the page stays intact
     assert data["num_points"] == data["num_shown"] == result.num_points
     xyz = result.points.numpy().astype(np.float64)
     low, span = np.asarray(data["bbox_min"]), np.asarray(data["bbox_span"])
