@@ -74,7 +74,7 @@ def knn_edges(points: np.ndarray, num_neighbors: int,
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     tree = cKDTree(points)
     upper = np.inf if max_edge_length is None else float(max_edge_length)
-    distances, neighbors = tree.query(points, k=k, distance_upper_bound=upper)
+    distances, neighbors = tree.query(points, k=k, distance_upper_bound=upper, workers=-1)
     rows = np.repeat(np.arange(num_points, dtype=np.int64), k)
     cols = neighbors.reshape(-1).astype(np.int64)
     keep = (cols < num_points) & (cols != rows) & np.isfinite(distances.reshape(-1))
@@ -168,14 +168,15 @@ def _fh_reference(num_vertices: int, a: np.ndarray, b: np.ndarray, w: np.ndarray
 
 
 def _fh_contracted(num_vertices: int, a: np.ndarray, b: np.ndarray, w: np.ndarray,
-                   k_thresh: float, min_size: int) -> np.ndarray:
-    """The same result with two exact shortcuts.
+                   k_thresh: float, min_size: int, chunk: int = 1 << 18) -> np.ndarray:
+    """The same result with exact shortcuts.
 
     1. Zero-weight edges come first and always merge (0 <= Int + k/|C| since k > 0), and
        merging them leaves Int = 0: their connected components are computed at once.
-    2. Edges inside one component are no-ops (the merge loop's check), and in the small
-       pass an edge between two components that are already large never merges (sizes
-       only grow): both are dropped before the sequential loops.
+    2. The sequential loops run over chunks of the remaining sorted edges; before each chunk
+       the edges they would skip are dropped with array operations: edges inside one
+       component (both loops), and in the small pass edges between two components that are
+       already large (sizes only grow, so they never merge).
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -187,23 +188,27 @@ def _fh_contracted(num_vertices: int, a: np.ndarray, b: np.ndarray, w: np.ndarra
     first = np.full(component.max() + 1, num_vertices, dtype=np.int64)
     np.minimum.at(first, component, np.arange(num_vertices))
     root = first[component]
-    counts = np.bincount(component)
     size_arr = np.ones(num_vertices, dtype=np.int64)
-    size_arr[first] = counts
-    rest = ~zero & (root[a] != root[b])
+    size_arr[first] = np.bincount(component)
+    rest = np.flatnonzero(~zero)
     parent = root.tolist()
     size = size_arr.tolist()
     threshold = (k_thresh / size_arr.astype(np.float64)).tolist()
-    _merge_loop(parent, size, threshold, root[a[rest]].tolist(), root[b[rest]].tolist(),
-                w[rest].tolist(), k_thresh)
-    roots = _roots(parent)
-    if min_size > 1:
-        sizes = np.asarray(size, dtype=np.int64)
-        ra, rb = roots[a], roots[b]
-        live = (ra != rb) & ((sizes[ra] < min_size) | (sizes[rb] < min_size))
-        _small_loop(parent, size, ra[live].tolist(), rb[live].tolist(), min_size)
+    for start in range(0, rest.shape[0], chunk):
+        edges = rest[start:start + chunk]
         roots = _roots(parent)
-    return roots
+        ra, rb = roots[a[edges]], roots[b[edges]]
+        live = ra != rb
+        _merge_loop(parent, size, threshold, ra[live].tolist(), rb[live].tolist(),
+                    w[edges[live]].tolist(), k_thresh)
+    if min_size > 1:
+        for start in range(0, a.shape[0], chunk):
+            roots = _roots(parent)
+            sizes = np.asarray(size, dtype=np.int64)
+            ra, rb = roots[a[start:start + chunk]], roots[b[start:start + chunk]]
+            live = (ra != rb) & ((sizes[ra] < min_size) | (sizes[rb] < min_size))
+            _small_loop(parent, size, ra[live].tolist(), rb[live].tolist(), min_size)
+    return _roots(parent)
 
 
 def felzenszwalb_graph(num_vertices: int, a: np.ndarray, b: np.ndarray, weights: np.ndarray,

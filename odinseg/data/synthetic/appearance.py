@@ -177,4 +177,4 @@ def shade(albedo_: np.ndarray, points: np.ndarray, normals: np.ndarray, light: n
 
 def tone_map(radiance: np.ndarray) -> np.ndarray:
     """Linear radiance -> display value in [0, 1] (gamma 2.2)."""
-    return np.clip(radiance, 0.0, 1.0) ** (1.0 / 2.2)
+    return np.clip(radiance, 0.0, 1.0) ** radiance.dtype.type(1.0 / 2.2)

@@ -39,11 +39,11 @@ def _write_one(task: tuple) -> dict | None:
     from odinseg.data.scannet import write_benchmark_gt, write_scannet_scene
     from odinseg.data.synthetic.stats import scene_statistics
 
-    out, index, seed, config, color_format, with_stats, frame_bar = task
+    out, index, seed, config, color_format, with_stats, frame_bar, threads = task
     out = Path(out)
     name = scene_name(index)
     bar = tqdm(total=config.num_frames, desc=name, unit="frame", leave=False, disable=not frame_bar)
-    generated = generate(index, seed, config, progress=bar.update)
+    generated = generate(index, seed, config, progress=bar.update, threads=threads)
     bar.close()
     scene = generated.scene
     write_scannet_scene(scene, out / name, color_format=color_format)
@@ -105,8 +105,9 @@ def write_dataset(out: str | Path, num_scenes: int, seed: int, config: SynthConf
                   file, indent=1, sort_keys=True)
         file.write("\n")
     workers = min(int(workers), int(num_scenes))
-    tasks = [(str(out), i, int(seed), config, color_format, stats, progress and workers == 1)
-             for i in range(int(num_scenes))]
+    # one process: two render threads; several: one thread each (the processes fill the cores)
+    tasks = [(str(out), i, int(seed), config, color_format, stats, progress and workers == 1,
+              2 if workers == 1 else 1) for i in range(int(num_scenes))]
     bar = tqdm(total=len(tasks), desc="synthetic scenes", unit="scene", disable=not progress)
     results: list[dict | None] = []
     if workers == 1:

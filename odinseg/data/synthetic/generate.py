@@ -88,8 +88,15 @@ class GeneratedScene:
     raw_segments: np.ndarray
 
 
-def generate(index: int, seed: int, config: SynthConfig | None = None, progress=None) -> GeneratedScene:
-    """Generate scene ``index`` of the dataset with ``seed``; ``progress(n)`` is called per frame."""
+def generate(index: int, seed: int, config: SynthConfig | None = None, progress=None, *,
+             threads: int = 2) -> GeneratedScene:
+    """Generate scene ``index`` of the dataset with ``seed``; ``progress(n)`` is called per frame.
+
+    ``threads`` render views concurrently (numpy releases the GIL in its array loops); the
+    sensor effects then run in view order, so the result does not depend on it.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
     import torch
 
     from odinseg.data.classes import scannet20
@@ -114,14 +121,18 @@ def generate(index: int, seed: int, config: SynthConfig | None = None, progress=
     depth = np.zeros((len(frame_ids), height, width), np.float32)
     semantic = np.zeros((len(frame_ids), height, width), np.int64)
     instance = np.zeros((len(frame_ids), height, width), np.int64)
-    for v, pose in enumerate(true_poses):
-        view = render_view(layout, K, pose, height, width)
-        rgb[v] = sensor_color(view.radiance, float(exposure[v]), balance[v], config.sensor.color_noise,
-                              rng_color)
-        depth[v] = sensor_depth(view.depth, view.incidence, rng_depth, config.sensor)
-        semantic[v], instance[v] = view.semantic, view.instance
-        if progress is not None:
-            progress(1)
+    chunk = 4 * max(1, int(threads))
+    with ThreadPoolExecutor(max(1, int(threads))) as pool:
+        for start in range(0, len(frame_ids), chunk):
+            views = pool.map(lambda pose: render_view(layout, K, pose, height, width),
+                             true_poses[start:start + chunk])
+            for v, view in enumerate(views, start):
+                rgb[v] = sensor_color(view.radiance, float(exposure[v]), balance[v],
+                                      config.sensor.color_noise, rng_color)
+                depth[v] = sensor_depth(view.depth, view.incidence, rng_depth, config.sensor)
+                semantic[v], instance[v] = view.semantic, view.instance
+                if progress is not None:
+                    progress(1)
     cloud = build_point_cloud(layout, float(config.point_spacing), rng_cloud)
     sp = config.superpoints
     raw = segment_points(cloud["points"], cloud["normals"], cloud["colors"], k_thresh=sp.k_thresh,

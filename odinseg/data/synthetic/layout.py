@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -98,6 +99,15 @@ class Layout:
     def num_instances(self) -> int:
         """Labelled instances (walls and floor included)."""
         return sum(1 for o in self.objects if o.instance > 0)
+
+    @cached_property
+    def geometry(self) -> dict[str, np.ndarray]:
+        """Stacked primitive geometry for the renderer, computed once (a layout is not
+        modified after it is built): corners [P,8,3], center [P,3], half [P,3], yaw [P]."""
+        return {"corners": np.stack([p.corners() for p in self.primitives]),
+                "center": np.stack([p.center for p in self.primitives]),
+                "half": np.stack([p.half for p in self.primitives]),
+                "yaw": np.array([p.yaw for p in self.primitives])}
 
 
 @dataclass
@@ -707,7 +717,7 @@ def _chairs_around(b: _Builder, table: int, count: int) -> list[int]:
     rng = b.rng
     template = build_chair(rng)
     materials = {slot: slot_material(rng, _slot_family("chair", slot)) for slot in ("main", "second")}
-    touching = rng.random() < 0.5
+    touching = rng.random() < 0.7
     gap_side = 0.0 if touching else rng.uniform(0.03, 0.25)
     gap_table = 0.0 if rng.random() < 0.4 else rng.uniform(0.02, 0.2)
     group = b.new_group()
@@ -899,9 +909,32 @@ def _living(b: _Builder) -> None:
         _free_standing(b, build_chair(rng), "chair")
 
 
+def _desk_row(b: _Builder) -> None:
+    """Two or three desks side by side along a wall, a chair at each."""
+    rng = b.rng
+    depth, height = rng.uniform(0.6, 0.8), rng.uniform(0.72, 0.76)
+    desks = []
+    for _ in range(int(rng.integers(2, 4))):
+        desk = build_desk(rng)
+        parts = [(k, (x, y * depth / desk.depth, z * height / desk.height), (sx, sy * depth / desk.depth,
+                  sz * height / desk.height), slot) for k, (x, y, z), (sx, sy, sz), slot in desk.parts]
+        desks.append(Built(parts, desk.width, depth, height))
+    for index in _row_against_wall(b, desks, "desk"):
+        x, y, hx, hy, yaw = b.objects[index].box[:5]
+        chair = build_chair(rng)
+        c, s = math.cos(yaw), math.sin(yaw)
+        off = hy + rng.uniform(0.0, 0.3) + chair.depth / 2
+        angle = yaw + math.pi + rng.normal(0, 0.2)
+        cx, cy = x - s * off, y + c * off
+        if b.free(b.box_of(chair, cx, cy, angle)):
+            b.add(chair, "chair", cx, cy, angle)
+
+
 def _office(b: _Builder) -> None:
     rng = b.rng
-    for _ in range(int(rng.integers(1, 4))):
+    if rng.random() < 0.5:
+        _desk_row(b)
+    for _ in range(int(rng.integers(1, 3))):
         _desk_with_chair(b)
     if rng.random() < 0.7:
         height = rng.uniform(0.7, 1.4)
@@ -945,6 +978,13 @@ def _filler(b: _Builder) -> None:
     name = names[int(rng.choice(len(names), p=p / p.sum()))]
     if name == "picture":
         _pictures(b, 1)
+    elif name == "chair" and rng.random() < 0.4:  # a set of touching chairs
+        template = build_chair(rng)
+        _row_against_wall(b, [template] * int(rng.integers(2, 5)), "chair")
+    elif name == "cabinet" and rng.random() < 0.4:  # a row of cabinets of one height
+        height, depth = rng.uniform(0.5, 1.2), rng.uniform(0.4, 0.6)
+        _row_against_wall(b, [build_cabinet(rng, height, depth) for _ in range(int(rng.integers(2, 4)))],
+                          "cabinet")
     elif name == "chair":
         _free_standing(b, build_chair(rng), "chair")
     elif name == "table":

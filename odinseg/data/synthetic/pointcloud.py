@@ -105,11 +105,25 @@ def sample_surfaces(layout: Layout, spacing: float, rng: np.random.Generator
 
 def hidden_mask(layout: Layout, points: np.ndarray, owner: np.ndarray,
                 margin: float = _HIDDEN_MARGIN) -> np.ndarray:
-    """Points strictly inside another primitive grown by ``margin`` -> bool [M]."""
+    """Points strictly inside another primitive grown by ``margin`` -> bool [M].
+
+    The shell slabs (walls, floor, ceiling) cover everything beyond the room box's faces, so
+    for them "inside the grown slab" is one coordinate comparison per face.
+    """
+    from odinseg.data.synthetic.render import shell_primitives
+
     hidden = np.zeros(points.shape[0], dtype=bool)
+    faces = shell_primitives(layout)
+    for face, p in faces.items():
+        axis = face // 2
+        beyond = points[:, axis] < margin if face % 2 == 0 else points[:, axis] > layout.size[axis] - margin
+        hidden |= beyond & (owner != p)
+    shell = set(faces.values())
     order = np.argsort(points[:, 0], kind="stable")
     xs = points[order, 0]
     for p, prim in enumerate(layout.primitives):
+        if p in shell:
+            continue
         corners = prim.corners()
         lo, hi = corners.min(axis=0) - margin, corners.max(axis=0) + margin
         start, stop = np.searchsorted(xs, lo[0]), np.searchsorted(xs, hi[0], side="right")
@@ -118,6 +132,15 @@ def hidden_mask(layout: Layout, points: np.ndarray, owner: np.ndarray,
                          & (owner[candidates] != p)]
         if box.shape[0]:
             hidden[box[prim.contains(points[box], margin)]] = True
+    return hidden
+
+
+def hidden_mask_reference(layout: Layout, points: np.ndarray, owner: np.ndarray,
+                          margin: float = _HIDDEN_MARGIN) -> np.ndarray:
+    """Every point against every other primitive's grown solid (the reference)."""
+    hidden = np.zeros(points.shape[0], dtype=bool)
+    for p, prim in enumerate(layout.primitives):
+        hidden |= prim.contains(points, margin) & (owner != p)
     return hidden
 
 

@@ -148,13 +148,9 @@ def _with_normals(layout: Layout, origin: np.ndarray, dirs: np.ndarray, t: np.nd
                   primitive: np.ndarray) -> Hits:
     """Normals of the winning hits, by intersecting each ray once more with its primitive."""
     normal = np.zeros_like(dirs)
-    order = np.argsort(primitive, kind="stable")
-    bounds = np.flatnonzero(np.diff(primitive[order])) + 1
-    for chunk in np.split(order, bounds):
-        if chunk.shape[0] == 0 or primitive[chunk[0]] < 0:
-            continue
+    for p, chunk in _chunks(primitive):
         o = origin if origin.ndim == 1 else origin[chunk]
-        _, normal[chunk] = _intersect(layout.primitives[int(primitive[chunk[0]])], o, dirs[chunk], True)
+        _, normal[chunk] = _intersect(layout.primitives[p], o, dirs[chunk], True)
     return Hits(np.where(primitive >= 0, t, np.inf), primitive, normal)
 
 
@@ -206,21 +202,11 @@ def _room_exit(layout: Layout, origin: np.ndarray, dirs: np.ndarray, faces: dict
 _EDGES = [(i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1]
 
 
-def _screen_rect(primitive, corners: np.ndarray, origin: np.ndarray, intrinsics: np.ndarray,
-                 height: int, width: int, reach: float) -> tuple[int, int, int, int] | None:
-    """Pixel rectangle (u0, u1, v0, v1) that contains every pixel whose ray can hit the
-    primitive, or None for the whole image.
-
-    The bounding box is clipped to z >= near, where near is small enough that no point of the
-    box lies in the frustum in front of the near plane (such a point would be closer to the
-    camera than the box's distance); the projection of the clipped convex polytope is
-    bounded by its projected vertices.
-    """
-    local = primitive.to_local(origin[None])[0]
-    distance = float(np.linalg.norm(np.maximum(np.abs(local) - primitive.half, 0.0)))
-    near = 0.999 * distance / reach
-    if near <= 1e-9:
-        return None
+def _clipped_rect(corners: np.ndarray, near: float, intrinsics: np.ndarray, height: int,
+                  width: int) -> tuple[int, int, int, int]:
+    """Pixel rectangle bounding the projection of a box (camera-frame corners [8,3]) clipped
+    to z >= near: the clipped convex polytope's vertices are the corners in front and the
+    edge crossings of the plane."""
     z = corners[:, 2]
     points = [corners[z >= near]]
     for i, j in _EDGES:
@@ -236,53 +222,83 @@ def _screen_rect(primitive, corners: np.ndarray, origin: np.ndarray, intrinsics:
     return u0, u1, v0, v1
 
 
+def screen_rects(layout: Layout, cam_to_world: np.ndarray, intrinsics: np.ndarray, height: int,
+                 width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For every primitive: whether it can be seen at all [P], the nearest corner depth [P]
+    and the pixel rectangle (u0, u1, v0, v1) [P,4] that contains every pixel whose ray can
+    hit it ((0, W-1, 0, H-1) when it may come closer than the clipping distance).
+
+    A convex solid entirely behind the image plane cannot meet rays (z > 0). Otherwise its
+    bounding box is clipped to z >= near, with near small enough that no point of the box
+    lies in the frustum in front of the near plane (such a point would be closer to the
+    camera than the box's distance), and the projection of the clipped polytope is bounded
+    by its projected vertices.
+    """
+    g = layout.geometry
+    rotation, center = cam_to_world[:3, :3], cam_to_world[:3, 3]
+    corners = (g["corners"] - center) @ rotation  # camera frame [P,8,3]
+    z = corners[..., 2]
+    visible = (z > 0).any(axis=1)
+    # distance from the camera centre to each bounding box
+    c, s = np.cos(g["yaw"]), np.sin(g["yaw"])
+    d = center - g["center"]
+    local = np.stack([c * d[:, 0] + s * d[:, 1], c * d[:, 1] - s * d[:, 0], d[:, 2]], axis=1)
+    distance = np.linalg.norm(np.maximum(np.abs(local) - g["half"], 0.0), axis=1)
+    image_corners = np.array([[-0.5, -0.5, 1.0], [width - 0.5, height - 0.5, 1.0],
+                              [-0.5, height - 0.5, 1.0], [width - 0.5, -0.5, 1.0]])
+    reach = float(np.linalg.norm(image_corners @ np.linalg.inv(intrinsics).T, axis=1).max())
+    near = 0.999 * distance / reach  # frustum points nearer than this are nearer than the box
+    rects = np.tile(np.array([0, width - 1, 0, height - 1]), (len(z), 1))
+    simple = visible & (z >= near[:, None]).all(axis=1) & (near > 1e-9)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = corners[..., :2] / corners[..., 2:3] @ intrinsics[:2, :2].T + intrinsics[:2, 2]
+    lo, hi = np.floor(uv.min(axis=1)), np.ceil(uv.max(axis=1))
+    rects[simple, 0] = np.maximum(0, lo[simple, 0])
+    rects[simple, 1] = np.minimum(width - 1, hi[simple, 0])
+    rects[simple, 2] = np.maximum(0, lo[simple, 1])
+    rects[simple, 3] = np.minimum(height - 1, hi[simple, 1])
+    for p in np.flatnonzero(visible & ~simple & (near > 1e-9)).tolist():
+        rects[p] = _clipped_rect(corners[p], float(near[p]), intrinsics, height, width)
+    return visible, z.min(axis=1), rects
+
+
 def cast_view(layout: Layout, intrinsics: np.ndarray, cam_to_world: np.ndarray, height: int,
               width: int, rays: tuple[np.ndarray, np.ndarray] | None = None) -> Hits:
-    """Pixel rays of one view [H*W] (the fast path).
+    """Hits of the pixel rays of one view [H*W] (the fast path, :func:`_cast`)."""
+    origin, dirs = rays if rays is not None else pixel_rays(intrinsics, cam_to_world, height, width)
+    t, primitive = _cast(layout, intrinsics, cam_to_world, height, width, origin, dirs)
+    return _with_normals(layout, origin, dirs, t, primitive)
+
+
+def _cast(layout: Layout, intrinsics: np.ndarray, cam_to_world: np.ndarray, height: int,
+          width: int, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest hit (t [N], primitive [N]) of the pixel rays of one view.
 
     The camera must be inside the room box: the shell hit is where the ray leaves the box;
     objects are tested front to back (by their nearest corner depth), each against the
-    pixels of its screen rectangle whose current hit is not nearer than that corner depth
-    (nothing of the object can be nearer). Same hits as :func:`cast_rays_reference` up to
-    rounding.
+    pixels of its screen rectangle (:func:`screen_rects`) whose current hit is not nearer
+    than that corner depth (nothing of the object can be nearer). Same hits as
+    :func:`cast_rays_reference` up to rounding.
     """
-    origin, dirs = rays if rays is not None else pixel_rays(intrinsics, cam_to_world, height, width)
     if not ((origin > 0).all() and (origin < layout.size).all()):
         raise ValueError(f"camera centre {origin.tolist()} is outside the room box")
     faces = shell_primitives(layout)
     t_best, p_best = _room_exit(layout, origin, dirs, faces)
-    shell = set(faces.values())
-    rotation, center = cam_to_world[:3, :3], cam_to_world[:3, 3]
-    # Image corners in normalised coordinates: a frustum point at depth z is within
-    # z * reach of the camera centre.
-    corner_uv = np.array([[-0.5, -0.5, 1.0], [width - 0.5, height - 0.5, 1.0],
-                          [-0.5, height - 0.5, 1.0], [width - 0.5, -0.5, 1.0]])
-    reach = float(np.linalg.norm(corner_uv @ np.linalg.inv(intrinsics).T, axis=1).max())
-    candidates = []
-    for p, primitive in enumerate(layout.primitives):
-        if p in shell:
+    visible, z_min, rects = screen_rects(layout, cam_to_world, intrinsics, height, width)
+    visible[list(faces.values())] = False
+    order = np.flatnonzero(visible)
+    order = order[np.lexsort((order, z_min[order]))]
+    for p in order.tolist():
+        u0, u1, v0, v1 = rects[p].tolist()
+        if u0 > u1 or v0 > v1:
             continue
-        corners = (primitive.corners() - center) @ rotation  # camera frame [8,3]
-        z = corners[:, 2]
-        if (z <= 0).all():
-            continue  # a convex solid behind the image plane cannot meet rays with z > 0
-        candidates.append((float(z.min()), p, corners))
-    candidates.sort(key=lambda item: (item[0], item[1]))
-    for z_min, p, corners in candidates:
-        rect = _screen_rect(layout.primitives[p], corners, origin, intrinsics, height, width, reach)
-        if rect is None:
-            index = np.arange(height * width)
-        else:
-            u0, u1, v0, v1 = rect
-            if u0 > u1 or v0 > v1:
-                continue
-            index = (np.arange(v0, v1 + 1)[:, None] * width + np.arange(u0, u1 + 1)[None, :]).ravel()
-            index = index[t_best[index] >= z_min]
-            if index.shape[0] == 0:
-                continue
+        index = (np.arange(v0, v1 + 1)[:, None] * width + np.arange(u0, u1 + 1)[None, :]).ravel()
+        index = index[t_best[index] >= z_min[p]]
+        if index.shape[0] == 0:
+            continue
         t, _ = _intersect(layout.primitives[p], origin, dirs[index])
         _keep_nearer(t_best, p_best, index, t, p)
-    return _with_normals(layout, origin, dirs, t_best, p_best)
+    return np.where(p_best >= 0, t_best, np.inf), p_best
 
 
 @dataclass
@@ -299,21 +315,26 @@ class ViewRender:
     incidence: np.ndarray
 
 
+def _chunks(primitive: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """(primitive, row indices) for every primitive present in ``primitive [N]`` (-1 skipped)."""
+    order = np.argsort(primitive, kind="stable")
+    bounds = np.flatnonzero(np.diff(primitive[order])) + 1
+    return [(int(primitive[c[0]]), c) for c in np.split(order, bounds) if c.shape[0] and primitive[c[0]] >= 0]
+
+
+def _radiance(layout: Layout, p: int, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    prim = layout.primitives[p]
+    local = prim.to_local(points) + prim.texture_offset
+    return shade(albedo(prim.material, local), points, normals, layout.light, layout.ambient,
+                 prim.material.emission)
+
+
 def surface_radiance(layout: Layout, points: np.ndarray, normals: np.ndarray,
                      primitive: np.ndarray) -> np.ndarray:
     """Lambertian radiance [N,3] of surface points on the given primitives (-1: black)."""
     radiance = np.zeros_like(points)
-    order = np.argsort(primitive, kind="stable")
-    sorted_prim = primitive[order]
-    bounds = np.flatnonzero(np.diff(sorted_prim)) + 1
-    for chunk in np.split(order, bounds):
-        p = int(primitive[chunk[0]]) if chunk.shape[0] else -1
-        if p < 0:
-            continue
-        prim = layout.primitives[p]
-        local = prim.to_local(points[chunk]) + prim.texture_offset
-        radiance[chunk] = shade(albedo(prim.material, local), points[chunk], normals[chunk],
-                                layout.light, layout.ambient, prim.material.emission)
+    for p, chunk in _chunks(primitive):
+        radiance[chunk] = _radiance(layout, p, points[chunk], normals[chunk])
     return radiance
 
 
@@ -321,18 +342,22 @@ def render_view(layout: Layout, intrinsics: np.ndarray, cam_to_world: np.ndarray
                 width: int) -> ViewRender:
     """Render depth, labels and linear radiance of one view (no sensor effects)."""
     origin, dirs = pixel_rays(intrinsics, cam_to_world, height, width)
-    hits = cast_view(layout, intrinsics, cam_to_world, height, width, rays=(origin, dirs))
-    valid = hits.primitive >= 0
-    t = np.where(valid, hits.t, 0.0)
-    points = origin + dirs * t[:, None]
-    radiance = surface_radiance(layout, points, hits.normal, hits.primitive)
+    t, primitive = _cast(layout, intrinsics, cam_to_world, height, width, origin, dirs)
+    valid = primitive >= 0
+    t = np.where(valid, t, 0.0)
+    normal = np.zeros_like(dirs)
+    radiance = np.zeros_like(dirs)
+    for p, chunk in _chunks(primitive):
+        # the entry face's normal: the ray meets its own primitive once more
+        _, normal[chunk] = _intersect(layout.primitives[p], origin, dirs[chunk], True)
+        radiance[chunk] = _radiance(layout, p, origin + dirs[chunk] * t[chunk, None], normal[chunk])
     object_of = np.array([p.object_index for p in layout.primitives] + [-1])
     semantic_of = np.array([o.semantic for o in layout.objects] + [0])
     instance_of = np.array([o.instance for o in layout.objects] + [0])
-    obj = object_of[hits.primitive]  # -1 -> the appended void entry
-    unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-    incidence = np.where(valid, np.abs(np.einsum("ij,ij->i", unit, hits.normal)), 0.0)
+    obj = object_of[primitive]  # -1 -> the appended void entry
+    unit_dot = np.abs(np.einsum("ij,ij->i", dirs, normal)) / np.linalg.norm(dirs, axis=1)
+    incidence = np.where(valid, unit_dot, 0.0)
     shape = (height, width)
     return ViewRender(t.reshape(shape), radiance.reshape(shape + (3,)),
                       semantic_of[obj].reshape(shape), instance_of[obj].reshape(shape),
-                      hits.normal.reshape(shape + (3,)), incidence.reshape(shape))
+                      normal.reshape(shape + (3,)), incidence.reshape(shape))

@@ -69,11 +69,13 @@ def frame_gains(rng: np.random.Generator, num_frames: int, config: SensorConfig
 
 def sensor_color(radiance: np.ndarray, exposure: float, balance: np.ndarray, noise: float,
                  rng: np.random.Generator) -> np.ndarray:
-    """Linear radiance [H,W,3] -> uint8 [H,W,3] through exposure, white balance, gamma, noise."""
-    value = tone_map(radiance * exposure * balance[None, None]) * 255.0
+    """Linear radiance [H,W,3] -> uint8 [H,W,3] through exposure, white balance, gamma, noise
+    (float32 arithmetic: the result is 8-bit)."""
+    gain = (np.float32(exposure) * balance.astype(np.float32))[None, None]
+    value = tone_map(radiance.astype(np.float32) * gain) * np.float32(255.0)
     if noise > 0:
-        value = value + rng.normal(0.0, noise, value.shape)
-    return np.clip(np.round(value), 0, 255).astype(np.uint8)
+        value += np.float32(noise) * rng.standard_normal(value.shape, dtype=np.float32)
+    return np.clip(np.rint(value), 0, 255).astype(np.uint8)
 
 
 def quantize_mm(depth: np.ndarray) -> np.ndarray:
@@ -109,7 +111,8 @@ def sensor_depth(depth: np.ndarray, incidence: np.ndarray, rng: np.random.Genera
         h, w = depth.shape
         coarse = rng.random((max(1, h // 12), max(1, w // 12))).astype(np.float32)
         field = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
-        valid &= field > np.quantile(field, config.dropout)
+        kth = int(config.dropout * (field.size - 1))
+        valid &= field > np.partition(field.ravel(), kth)[kth]
     if config.depth_range is not None:
         valid &= (out >= config.depth_range[0]) & (out <= config.depth_range[1])
     valid &= out > 0

@@ -165,3 +165,85 @@ def class_guessing_accuracy(scenes, k: int = 5) -> dict[str, float]:
     result["majority_class"] = float(np.bincount(labels).max() / labels.shape[0]) if labels.size else 0.0
     result["num_instances"] = int(labels.shape[0])
     return result
+
+
+def oracle_segment_predictions(segments: np.ndarray, instance: np.ndarray, semantic: np.ndarray
+                               ) -> list[tuple[np.ndarray, int, float]]:
+    """The best any segment-level method can do: every segment goes to its majority
+    instance; one prediction (mask [M], label, score 1) per labelled object instance."""
+    segments, instance, semantic = np.asarray(segments), np.asarray(instance), np.asarray(semantic)
+    _, seg = np.unique(segments, return_inverse=True)
+    _, inst = np.unique(instance, return_inverse=True)
+    width = inst.max() + 1
+    pairs, counts = np.unique(seg * width + inst, return_counts=True)
+    order = np.lexsort((-counts, pairs // width))
+    first = np.ones(order.shape[0], dtype=bool)
+    first[1:] = (pairs // width)[order][1:] != (pairs // width)[order][:-1]
+    majority = np.empty(seg.max() + 1, dtype=np.int64)
+    majority[(pairs // width)[order][first]] = (pairs % width)[order][first]
+    owner = np.unique(instance)[majority[seg]]  # each point's segment's majority instance id
+    preds = []
+    for object_id in np.unique(instance[instance > 0]).tolist():
+        label = int(np.bincount(semantic[instance == object_id]).argmax())
+        mask = owner == object_id
+        if mask.any():
+            preds.append((mask, label, 1.0))
+    return preds
+
+
+def remove_planes(points: np.ndarray, normals: np.ndarray, rng: np.random.Generator, *,
+                  threshold: float = 0.02, min_fraction: float = 0.03, max_planes: int = 8,
+                  hypotheses: int = 200, sample: int = 20000) -> np.ndarray:
+    """RANSAC-style removal of the dominant planes (floor, walls): planes proposed from a point
+    and its normal, scored on a subsample; returns the bool mask [M] of plane points."""
+    removed = np.zeros(points.shape[0], dtype=bool)
+    for _ in range(max_planes):
+        remaining = np.flatnonzero(~removed)
+        if remaining.shape[0] < 3:
+            break
+        probe = rng.choice(remaining, min(sample, remaining.shape[0]), replace=False)
+        seeds = rng.choice(probe, min(hypotheses, probe.shape[0]), replace=False)
+        n, d = normals[seeds], -np.einsum("ij,ij->i", normals[seeds], points[seeds])
+        distance = np.abs(points[probe] @ n.T + d)  # [S,H]
+        aligned = np.abs(normals[probe] @ n.T) > 0.9
+        best = int(np.argmax(((distance < threshold) & aligned).sum(0)))
+        inliers = remaining[(np.abs(points[remaining] @ n[best] + d[best]) < threshold)
+                            & (np.abs(normals[remaining] @ n[best]) > 0.9)]
+        if inliers.shape[0] < min_fraction * points.shape[0]:
+            break
+        removed[inliers] = True
+    return removed
+
+
+def size_baseline_predictions(points: np.ndarray, normals: np.ndarray, train_shapes: np.ndarray,
+                              train_labels: np.ndarray, rng: np.random.Generator, *,
+                              radius: float = 0.05, min_points: int = 100, k: int = 5
+                              ) -> list[tuple[np.ndarray, int, float]]:
+    """A non-learned instance baseline: remove the dominant planes, take connected components
+    of the rest (points within ``radius``), label each by the k nearest training instances'
+    shape features (:func:`instance_features`). Returns (mask [M], label, score) per cluster."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    keep = np.flatnonzero(~remove_planes(points, normals, rng))
+    if keep.shape[0] == 0:
+        return []
+    pairs = cKDTree(points[keep]).query_pairs(radius, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(keep),) * 2)
+    _, component = connected_components(graph, directed=False)
+    mean, std = train_shapes.mean(0), train_shapes.std(0) + 1e-9
+    reference = (train_shapes - mean) / std
+    preds = []
+    for c in np.flatnonzero(np.bincount(component) >= min_points):
+        members = keep[component == c]
+        xyz = points[members]
+        extent = xyz.max(0) - xyz.min(0)
+        feature = (np.array([max(extent[0], extent[1]), min(extent[0], extent[1]), extent[2],
+                             xyz[:, 2].min(), xyz[:, 2].max()]) - mean) / std
+        nearest = np.argsort(((reference - feature) ** 2).sum(1), kind="stable")[:k]
+        values, votes = np.unique(train_labels[nearest], return_counts=True)
+        mask = np.zeros(points.shape[0], dtype=bool)
+        mask[members] = True
+        preds.append((mask, int(values[votes.argmax()]), float(votes.max() / k)))
+    return preds
