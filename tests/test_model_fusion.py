@@ -28,17 +28,18 @@ def _random_attention_inputs(n=37, d=16, k=5, seed=0, dtype=torch.float64):
     neighbors = torch.randint(0, n, (n, k), generator=gen)
     neighbors[:, 0] = torch.arange(n)
     neighbors[::3, -2:] = -1  # missing neighbours
-    key_pos = torch.randn(n, k, d, generator=gen, dtype=dtype)
+    pos = [torch.randn(n, k, d, generator=gen, dtype=dtype), torch.randn(d, d, generator=gen, dtype=dtype) * 0.3,
+           torch.randn(d, generator=gen, dtype=dtype)]
     weights = [torch.randn(3 * d, d, generator=gen, dtype=dtype) * 0.3, torch.randn(3 * d, generator=gen, dtype=dtype),
                torch.randn(d, d, generator=gen, dtype=dtype) * 0.3, torch.randn(d, generator=gen, dtype=dtype)]
-    return query, feats, neighbors, key_pos, weights
+    return query, feats, neighbors, pos, weights
 
 
 def test_factorized_knn_attention_matches_reference():
-    query, feats, neighbors, key_pos, weights = _random_attention_inputs()
-    ref = knn_attention_reference(query, feats, neighbors, key_pos, *weights, heads=4)
+    query, feats, neighbors, pos, weights = _random_attention_inputs()
+    ref = knn_attention_reference(query, feats, neighbors, *pos, *weights, heads=4)
     for chunk in (7, 1000):
-        fast = knn_attention_factorized(query, feats, neighbors, key_pos, *weights, heads=4, chunk=chunk)
+        fast = knn_attention_factorized(query, feats, neighbors, *pos, *weights, heads=4, chunk=chunk)
         torch.testing.assert_close(fast, ref, atol=1e-10, rtol=1e-10)
     assert set(KNN_ATTENTION) == {"factorized", "reference"}
 
@@ -191,9 +192,9 @@ def test_sine_position_matches_the_formula():
 
 
 def test_knn_attention_ignores_missing_neighbours():
-    query, feats, neighbors, key_pos, weights = _random_attention_inputs(n=6, d=8, k=3)
+    query, feats, neighbors, pos, weights = _random_attention_inputs(n=6, d=8, k=3)
     neighbors[:, 1:] = -1
-    out = knn_attention_factorized(query, feats, neighbors, key_pos, *weights, heads=2)
+    out = knn_attention_factorized(query, feats, neighbors, *pos, *weights, heads=2)
     # only itself: the output is the projected value of the token itself
     value = F.linear(feats, weights[0].chunk(3)[2], weights[1].chunk(3)[2])
     torch.testing.assert_close(out, F.linear(value, weights[2], weights[3]))

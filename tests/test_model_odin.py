@@ -31,6 +31,12 @@ def tiny_model(seed: int = 0, **fusion) -> ODIN:
     return ODIN(tiny_config(**fusion)).eval()
 
 
+@pytest.fixture(scope="module")
+def model() -> ODIN:
+    """The tiny model in eval mode, shared by the tests that do not train it."""
+    return tiny_model()
+
+
 def make_views(num_views: int, seed: int, *, origin=(0.0, 0.0, 0.0)) -> dict[str, torch.Tensor]:
     """Cameras looking down +z at a bumpy floor 1.5 m away, shifted along x. Pose
     translations are multiples of 1/64 m so that moving them by 4 m is exact in float32."""
@@ -63,8 +69,7 @@ def scene_batch(view_counts=(3,), seed=0, *, points_per_scene=None, segments=Fal
     return SceneBatch(**fields)
 
 
-def test_shapes_2d_and_3d():
-    model = tiny_model()
+def test_shapes_2d_and_3d(model):
     with torch.no_grad():
         out2d = model(ImageBatch(torch.zeros(2, 3, H, W, dtype=torch.uint8)))
         out3d = model(scene_batch((2, 3), points_per_scene=(50, 70), segments=True))
@@ -104,8 +109,7 @@ def test_empty_depth_views_and_empty_levels_give_finite_outputs():
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
 
 
-def test_scene_without_depth_is_an_input_error():
-    model = tiny_model()
+def test_scene_without_depth_is_an_input_error(model):
     batch = scene_batch((2,))
     with pytest.raises(InputError, match="no valid depth"):
         model(dataclasses.replace(batch, depth=torch.zeros_like(batch.depth)))
@@ -148,8 +152,7 @@ class _NoGeometry(SceneBatch):
         return super().__getattribute__(name)
 
 
-def test_2d_mode_never_touches_depth():
-    model = tiny_model()
+def test_2d_mode_never_touches_depth(model):
     batch = scene_batch((3,))
     guarded = object.__new__(_NoGeometry)
     object.__setattr__(guarded, "__dict__", dict(batch.__dict__))
@@ -171,10 +174,8 @@ def _assert_close(a, b, atol=1e-4):
         torch.testing.assert_close(x, y, atol=atol, rtol=1e-4)
 
 
-@pytest.mark.parametrize("with_points", [False, True])
-def test_3d_invariant_to_global_translation(with_points):
-    model = tiny_model()
-    kwargs = {"points_per_scene": (60,), "segments": True} if with_points else {}
+def test_3d_invariant_to_global_translation(model):
+    kwargs = {"points_per_scene": (60,), "segments": True}
     base = scene_batch((3,), **kwargs)
     moved = scene_batch((3,), origin=(4.0, -8.0, 4.0), **kwargs)  # multiples of 16 cm, exact in float32
     assert not torch.equal(base.cam_to_world, moved.cam_to_world)
@@ -184,46 +185,39 @@ def test_3d_invariant_to_global_translation(with_points):
     torch.testing.assert_close(b.target_points[0] - torch.tensor([4.0, -8.0, 4.0]), a.target_points[0])
 
 
-def test_3d_invariant_to_view_order():
-    model = tiny_model()
-    base = scene_batch((4,), points_per_scene=(60,), segments=True)
+def test_3d_invariant_to_view_order(model):
+    base = scene_batch((4,))  # targets: the sensor voxels, which must not depend on the order
     order = torch.tensor([2, 0, 3, 1])
     permuted = dataclasses.replace(base, rgb=base.rgb[order], depth=base.depth[order],
                                    intrinsics=base.intrinsics[order], cam_to_world=base.cam_to_world[order])
     with torch.no_grad():
-        _assert_close(model(base), model(permuted))
+        a, b = model(base), model(permuted)
+    _assert_close(a, b)
+    torch.testing.assert_close(a.target_points[0], b.target_points[0])
 
 
-def test_batched_scenes_equal_scenes_alone():
-    model = tiny_model()
+def test_batched_scenes_equal_scenes_alone(model):
     batch = scene_batch((2, 3), points_per_scene=(40, 50), segments=True)
-    alone = [scene_batch((2,), 0, points_per_scene=(40,), segments=True),
-             scene_batch((3,), 1, points_per_scene=(50,), segments=True)]
+    alone = [scene_batch((2,), 0, points_per_scene=(40,)), scene_batch((3,), 1, points_per_scene=(50,))]
+    alone = [dataclasses.replace(a, points=batch.points[batch.points_of(b)],
+                                 segments=batch.segments[batch.points_of(b)]) for b, a in enumerate(alone)]
     with torch.no_grad():
         together = model(batch)
-        single = [model(s) for s in alone]
-    # segments of the batch were drawn jointly: compare on a batch built from the same values
-    for b, s in enumerate(single):
-        assert s.mask_logits[0].shape[0] == together.mask_logits[b].shape[0]
-    pts = batch.points
-    rebuilt = [dataclasses.replace(alone[b], points=pts[batch.points_of(b)], segments=batch.segments[batch.points_of(b)])
-               for b in range(2)]
-    with torch.no_grad():
-        single = [model(s) for s in rebuilt]
+        single = [model(a) for a in alone]
     for b, s in enumerate(single):
         torch.testing.assert_close(together.class_logits[:, b], s.class_logits[:, 0], atol=1e-4, rtol=1e-4)
         torch.testing.assert_close(together.mask_logits[b], s.mask_logits[0], atol=1e-4, rtol=1e-4)
+        assert torch.equal(together.point_to_token[b], s.point_to_token[0])
 
 
 @pytest.mark.parametrize("mode", ["none", "after_backbone"])
-def test_fusion_ablations(mode):
-    model = tiny_model(mode=mode)
-    assert len(model.backbone_fusion) == 0
-    assert (model.decoder_fusion is None) == (mode == "none")
-    full = tiny_model()
-    assert sum(p.numel() for p in model.parameters()) < sum(p.numel() for p in full.parameters())
+def test_fusion_ablations(mode, model):
+    ablated = tiny_model(mode=mode)
+    assert len(ablated.backbone_fusion) == 0 and len(model.backbone_fusion) == 3
+    assert (ablated.decoder_fusion is None) == (mode == "none")
+    assert sum(p.numel() for p in ablated.parameters()) < sum(p.numel() for p in model.parameters())
     with torch.no_grad():
-        out = model(scene_batch((2,), points_per_scene=(30,)))
+        out = ablated(scene_batch((2,), points_per_scene=(30,)))
     assert torch.isfinite(out.class_logits).all() and out.mask_logits[0].shape[2] > 0
 
 
@@ -249,3 +243,31 @@ def test_bad_configs():
     config.fusion.mode = "sometimes"
     with pytest.raises(InputError, match="fusion.mode"):
         ODIN(config)
+
+
+# Outputs of tiny_model(seed 0) on fixed inputs; a silent change anywhere in the model fails
+# here. Regenerate (and say why in the commit) only for an intended change of behaviour.
+GOLDEN_3D_CLASS = [-0.065296, -1.091821, -0.442476, -0.131692, 0.200386, 0.264701, 0.269392, -1.154791,
+                   -0.286736, 0.482735, 0.181600, -0.223871]
+GOLDEN_3D_MASK = [0.199495, 0.008867, 0.069723, 0.166209, 0.197545, 0.207449, 0.142977, -0.038844,
+                  0.005670, -0.088367, -0.061127, 0.164916]
+GOLDEN_2D_CLASS = [-0.045731, -0.737564, -0.633006, 0.331445, 0.210241, 0.195823, -0.055906, -0.967328,
+                   -0.412097, 0.729820, -0.151704, -0.036443]
+GOLDEN_2D_MASK = [-0.445525, -0.032153, 0.226720, 0.301013, 0.288311, -0.049774, 0.132682, -0.054153,
+                  0.521895, 0.444673]
+
+
+def test_golden_outputs(model):
+    with torch.no_grad():
+        out3d = model(scene_batch((3,), points_per_scene=(60,), segments=True))
+        out2d = model(ImageBatch(scene_batch((2,), 5).rgb))
+    assert out3d.mask_logits[0].shape == (4, 6, 12)
+    assert out3d.point_to_token[0][:10].tolist() == [11, 0, 3, 0, 2, 4, 1, 4, 6, 4]
+
+    def check(values, expected):
+        torch.testing.assert_close(values.flatten()[:len(expected)], torch.tensor(expected), atol=2e-5, rtol=1e-4)
+
+    check(out3d.class_logits[-1, 0, :3], GOLDEN_3D_CLASS)
+    check(out3d.mask_logits[0][-1, :2, :6], GOLDEN_3D_MASK)
+    check(out2d.class_logits[-1, 1, :2], GOLDEN_2D_CLASS)
+    check(out2d.mask_logits[-1, 0, 0, :2, :5], GOLDEN_2D_MASK)

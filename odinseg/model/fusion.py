@@ -201,18 +201,22 @@ def knn_attention_reference(
     query: torch.Tensor,
     feats: torch.Tensor,
     neighbors: torch.Tensor,
-    key_pos: torch.Tensor,
+    pos_hidden: torch.Tensor,
+    pos_weight: torch.Tensor,
+    pos_bias: torch.Tensor,
     in_proj_weight: torch.Tensor,
     in_proj_bias: torch.Tensor,
     out_proj_weight: torch.Tensor,
     out_proj_bias: torch.Tensor,
     heads: int,
 ) -> torch.Tensor:
-    """Plain kNN attention: keys = W_k (feats[j] + key_pos[i,j]) + b_k, values = W_v feats[j] + b_v.
+    """Plain kNN attention with relative-position keys.
 
-    query: [N,d] (already normalised, query position added); feats: [T,d] the tokens the
-    neighbours index; neighbors: [N,k] rows of feats (-1 = missing, ignored); key_pos:
-    [N,k,d]. Weights in nn.MultiheadAttention's layout. Returns [N,d].
+    key_pos[i,j] = pos_weight @ pos_hidden[i,j] + pos_bias (the last Linear of the position
+    MLP); keys = W_k (feats[j] + key_pos[i,j]) + b_k, values = W_v feats[j] + b_v.
+    query: [N,d] (normalised, query position added); feats: [T,d] the tokens neighbours index;
+    neighbors: [N,k] rows of feats (-1 = missing, ignored); pos_hidden: [N,k,d]. Attention
+    weights in nn.MultiheadAttention's layout. Returns [N,d].
     """
     num, dim = query.shape
     k = neighbors.shape[1]
@@ -221,6 +225,7 @@ def knn_attention_reference(
     bq, bk, bv = in_proj_bias.chunk(3)
     found = neighbors >= 0
     gathered = feats[neighbors.clamp(min=0)]  # [N,k,d]
+    key_pos = F.linear(pos_hidden, pos_weight, pos_bias)  # [N,k,d]
     q = F.linear(query, wq, bq).view(num, heads, head_dim)
     keys = F.linear(gathered + key_pos, wk, bk).view(num, k, heads, head_dim)
     values = F.linear(gathered, wv, bv).view(num, k, heads, head_dim)
@@ -234,7 +239,9 @@ def knn_attention_factorized(
     query: torch.Tensor,
     feats: torch.Tensor,
     neighbors: torch.Tensor,
-    key_pos: torch.Tensor,
+    pos_hidden: torch.Tensor,
+    pos_weight: torch.Tensor,
+    pos_bias: torch.Tensor,
     in_proj_weight: torch.Tensor,
     in_proj_bias: torch.Tensor,
     out_proj_weight: torch.Tensor,
@@ -242,33 +249,37 @@ def knn_attention_factorized(
     heads: int,
     chunk: int = ATTENTION_CHUNK,
 ) -> torch.Tensor:
-    """Same result as :func:`knn_attention_reference`, without projecting N*k keys.
+    """Same result as :func:`knn_attention_reference` with no per-neighbour projection.
 
-    Keys and values are projected once per token and gathered. The position part of the
-    score, q_h . (W_k,h key_pos), is computed as (W_k,h^T q_h) . key_pos: N*d*d work instead
-    of N*k*d*d. Queries are processed ``chunk`` at a time.
+    Per head h the score is q_h . (W_k,h (x_j + P h_ij + p) + b_k,h) = u_h . x_j
+    + w_h . h_ij + const, with u_h = W_k,h^T q_h, w_h = (W_k,h P)^T q_h (P, p: the position
+    MLP's last Linear) and a constant per (i, h) that softmax ignores. Values: the weighted
+    mean of the raw neighbour features is projected once, W_v,h (sum_j a_j x_j) + b_v,h,
+    since the weights sum to 1. Only raw features are gathered and every matrix product runs
+    per token, not per neighbour (N*d*d work instead of N*k*d*d). ``chunk`` queries at a time.
     """
     num, dim = query.shape
     head_dim = dim // heads
     wq, wk, wv = in_proj_weight.chunk(3)
-    bq, bk, bv = in_proj_bias.chunk(3)
-    token_keys = F.linear(feats, wk, bk).view(-1, heads, head_dim)  # [T,h,c]
-    token_values = F.linear(feats, wv, bv).view(-1, heads, head_dim)  # [T,h,c]
-    wk_heads = wk.view(heads, head_dim, dim)  # [h,c,d]
+    bq, _, bv = in_proj_bias.chunk(3)
+    # [h,c,2d]: q_h -> (u_h, w_h), one batched product over heads (c = d / h)
+    to_uw = torch.cat([wk, wk @ pos_weight], dim=1).view(heads, head_dim, 2 * dim)
+    wv_heads = wv.view(heads, head_dim, dim)  # [h,c,d]
     scale = 1.0 / math.sqrt(head_dim)
     outputs = []
     for start in range(0, num, chunk):
         end = min(start + chunk, num)
         idx = neighbors[start:end]
+        n, k = idx.shape
         found = idx >= 0
-        idx = idx.clamp(min=0)
-        q = F.linear(query[start:end], wq, bq).view(-1, heads, head_dim)  # [n,h,c]
-        q_in_feature_space = torch.einsum("nhc,hcd->nhd", q, wk_heads)  # [n,h,d]
-        scores = torch.einsum("nhc,nkhc->nhk", q, token_keys[idx])
-        scores = scores + torch.einsum("nhd,nkd->nhk", q_in_feature_space, key_pos[start:end])
-        scores = (scores * scale).masked_fill(~found[:, None, :], float("-inf"))
-        out = torch.einsum("nhk,nkhc->nhc", scores.softmax(-1), token_values[idx])
-        outputs.append(out.reshape(-1, dim))
+        gathered = feats.index_select(0, idx.clamp(min=0).flatten()).view(n, k, dim)  # [n,k,d]
+        q = F.linear(query[start:end], wq, bq).view(n, heads, head_dim).transpose(0, 1)  # [h,n,c]
+        uw = torch.bmm(q, to_uw).permute(1, 2, 0)  # [n,2d,h]
+        scores = torch.bmm(gathered, uw[:, :dim]) + torch.bmm(pos_hidden[start:end], uw[:, dim:])
+        scores = (scores * scale).masked_fill(~found[:, :, None], float("-inf"))  # [n,k,h]
+        mixed = torch.bmm(scores.softmax(1).transpose(1, 2), gathered)  # [n,h,d]
+        values = torch.einsum("nhd,hcd->nhc", mixed, wv_heads).reshape(n, dim) + bv
+        outputs.append(values)
     out = torch.cat(outputs) if len(outputs) != 1 else outputs[0]
     return F.linear(out, out_proj_weight, out_proj_bias)
 
@@ -300,12 +311,12 @@ class KNNAttention(nn.Module):
         nn.init.zeros_(self.out_proj.bias)
 
     def forward(self, query: torch.Tensor, feats: torch.Tensor, neighbors: torch.Tensor,
-                key_pos: torch.Tensor) -> torch.Tensor:
+                pos_hidden: torch.Tensor, pos_linear: nn.Linear) -> torch.Tensor:
         """query: [N,d]; feats: [N,d] (keys/values before projection); neighbors: [N,k];
-        key_pos: [N,k,d]. Returns [N,d]."""
-        return KNN_ATTENTION[self.impl](query, feats, neighbors, key_pos, self.in_proj_weight,
-                                        self.in_proj_bias, self.out_proj.weight, self.out_proj.bias,
-                                        self.heads)
+        pos_hidden: [N,k,d] the position MLP before its last Linear ``pos_linear``. -> [N,d]"""
+        return KNN_ATTENTION[self.impl](query, feats, neighbors, pos_hidden, pos_linear.weight,
+                                        pos_linear.bias, self.in_proj_weight, self.in_proj_bias,
+                                        self.out_proj.weight, self.out_proj.bias, self.heads)
 
 
 class CrossViewLayer(nn.Module):
@@ -318,10 +329,11 @@ class CrossViewLayer(nn.Module):
         self.ffn = FFNLayer(dim, ffn_dim, normalize_before=True)
         self.norm_out = nn.LayerNorm(dim)
 
-    def forward(self, x: torch.Tensor, neighbors: torch.Tensor, key_pos: torch.Tensor,
-                query_pos: torch.Tensor) -> torch.Tensor:
-        """x: [N,d]; neighbors: [N,k]; key_pos: [N,k,d]; query_pos: [d]. Returns [N,d]."""
-        x = x + self.attn(self.norm(x) + query_pos, x, neighbors, key_pos)
+    def forward(self, x: torch.Tensor, neighbors: torch.Tensor, pos_hidden: torch.Tensor,
+                pos_linear: nn.Linear, query_pos: torch.Tensor) -> torch.Tensor:
+        """x: [N,d]; neighbors: [N,k]; pos_hidden: [N,k,d] with the MLP's last layer
+        ``pos_linear`` (kpos = pos_linear(pos_hidden)); query_pos: [d]. Returns [N,d]."""
+        x = x + self.attn(self.norm(x) + query_pos, x, neighbors, pos_hidden, pos_linear)
         return self.norm_out(self.ffn(x))
 
 
@@ -341,10 +353,10 @@ class CrossViewAttention(nn.Module):
         found = neighbors >= 0
         relative = xyz[neighbors.clamp(min=0)] - xyz[:, None]  # [N,k,3], p_j - p_i
         relative = torch.where(found[..., None], relative, torch.zeros_like(relative))
-        key_pos = self.pe_layer(relative)  # [N,k,d]
+        pos_hidden = self.pe_layer[:-1](relative)  # [N,k,d]; the last Linear folds into the attention
         query_pos = self.pe_layer(xyz.new_zeros(1, 3))[0]  # [d]
         for layer in self.layers:
-            tokens = layer(tokens, neighbors, key_pos, query_pos)
+            tokens = layer(tokens, neighbors, pos_hidden, self.pe_layer[-1], query_pos)
         return tokens
 
     def forward(self, maps: torch.Tensor, level: VoxelLevel) -> torch.Tensor:

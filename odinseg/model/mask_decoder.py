@@ -474,13 +474,13 @@ def attention_mask_3d(
     neighbors, weights = interpolation
     out = []
     for b, scene_rows in enumerate(rows):
-        voxel_logits = logits[b][:, voxel_to_token[b]]  # [Q,Tv_b]
-        idx = neighbors[scene_rows]  # [n,k]
-        w = weights[scene_rows].to(voxel_logits.dtype)  # [n,k]
-        value = voxel_logits.new_zeros(voxel_logits.shape[0], idx.shape[0])  # [Q,n]
+        token_logits = logits[b].T.contiguous()  # [T_b,Q]: gathering rows is cache friendly
+        idx = voxel_to_token[b][neighbors[scene_rows]]  # [n,k] token of each neighbouring voxel
+        w = weights[scene_rows].to(token_logits.dtype)  # [n,k]
+        value = token_logits.new_zeros(idx.shape[0], token_logits.shape[1])  # [n,Q]
         for j in range(idx.shape[1]):
-            value = value + w[:, j] * voxel_logits[:, idx[:, j]]
-        out.append(F.pad(value < 0, (0, width - idx.shape[0]), value=True))
+            value = value + w[:, j:j + 1] * token_logits.index_select(0, idx[:, j])
+        out.append(F.pad(value.T < 0, (0, width - idx.shape[0]), value=True))
     return torch.stack(out)
 
 
