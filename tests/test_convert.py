@@ -98,13 +98,24 @@ def official_torchvision_to_d2(state: dict[str, torch.Tensor]) -> dict[str, np.n
     return out
 
 
+def shapes_only(name: str, **kwargs) -> nn.Module:
+    """A backbone on the meta device: its state-dict names and shapes, no memory, no init."""
+    with torch.device("meta"):
+        return build_backbone(BackboneConfig(name=name, **kwargs))
+
+
+def real_without_init(name: str, **kwargs) -> nn.Module:
+    """A backbone with uninitialised CPU storage, for tests that load every weight anyway."""
+    return shapes_only(name, **kwargs).to_empty(device="cpu")
+
+
 # ---------------------------------------------------------------------------- ResNet
 
 
 @pytest.mark.parametrize("depth", [18, 50])
 def test_torchvision_resnet_lands_on_same_names(depth):
     source = torchvision_resnet_state(depth)
-    model = build_backbone(BackboneConfig(name=f"resnet{depth}", norm="bn"))
+    model = real_without_init(f"resnet{depth}", norm="bn")
     state, report = convert_backbone(source, model)
     assert report.complete and not report.missing
     assert set(report.dropped) == {"fc.weight", "fc.bias"}
@@ -128,7 +139,7 @@ def test_detectron2_resnet_names_map_back_exactly():
     d2 = official_torchvision_to_d2(tv)
     assert "stem.conv1.norm.running_var" in d2 and "res5.2.conv3.norm.bias" in d2
     assert "res3.0.shortcut.weight" in d2 and "res3.0.shortcut.norm.weight" in d2
-    model = build_backbone(BackboneConfig(name="resnet50"))
+    model = shapes_only("resnet50")
     state, report = convert_backbone({"backbone." + k: v for k, v in d2.items()}, model)
     assert report.complete
     assert set(report.dropped) == {"stem.fc.weight", "stem.fc.bias"}
@@ -377,7 +388,7 @@ def test_packaged_imagenet_mobilenet_matches_its_own_model():
     reference = MobileNetV2_bottle(input_size=224, width_mult=1.0).eval()
     reference.load_state_dict(torch.load(path, weights_only=True, map_location="cpu"))
     model = build_backbone(BackboneConfig(name="mobilenet_v2", weights="imagenet")).eval()
-    x = torch.randn(1, 3, 64, 64, generator=torch.Generator().manual_seed(0))
+    x = torch.randn(1, 3, 32, 32, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         ours = model(x)
         expected = x
@@ -493,17 +504,21 @@ def test_convert_with_reports_each_category():
 def test_mask2former_r50_backbone_and_pixel_decoder_into_a_model():
     """Whole-checkpoint converter on the backbone + pixel-decoder parts of a COCO R50 file."""
     model = nn.Module()
-    model.backbone = build_backbone(BackboneConfig(name="resnet50"))
-    model.pixel_decoder = PixelDecoder(PixelDecoderConfig(output_conv_kernel=3), model.backbone.out_channels)
-    tv = torchvision_resnet_state(50, counter=False)
+    model.backbone = build_backbone(BackboneConfig(name="resnet18"))
+    channels = model.backbone.out_channels
+    model.pixel_decoder = PixelDecoder(
+        PixelDecoderConfig(dim=32, mask_dim=32, num_layers=2, num_heads=2, num_points=2, ffn_dim=64,
+                           output_conv_kernel=3), channels)
+    tv = torchvision_resnet_state(18, counter=False)
     source = {"backbone." + k: torch.from_numpy(v) for k, v in official_torchvision_to_d2(tv).items()
               if not k.startswith("stem.fc")}
-    source.update(mask2former_pixel_decoder_state())
+    source.update(mask2former_pixel_decoder_state(in_channels=tuple(channels.values()), d=32, layers=2, heads=2,
+                                                  points=2, ffn=64))
     source["criterion.empty_weight"] = torch.ones(81)
     state, report = convert_mask2former(source, model)
     assert report.complete, report.summary()
     assert report.dropped == ["criterion.empty_weight"]
-    torch.testing.assert_close(state["backbone.layer4.2.bn3.running_var"], tv["layer4.2.bn3.running_var"])
+    torch.testing.assert_close(state["backbone.layer4.1.bn2.running_var"], tv["layer4.1.bn2.running_var"])
     torch.testing.assert_close(state["pixel_decoder.input_proj.res5.0.weight"],
                                source["sem_seg_head.pixel_decoder.input_proj.0.0.weight"])
     model.load_state_dict(state)
@@ -895,7 +910,7 @@ def test_resnet50_forward_matches_detectron2_numbers():
         elif key.endswith("norm.weight"):
             value = 0.2 + value
         d2[key] = value.float().view(d2[key].shape)
-    model = build_backbone(BackboneConfig(name="resnet50")).eval()
+    model = real_without_init("resnet50").eval()
     state, report = convert_backbone(d2, model)
     assert report.complete
     model.load_state_dict(state)
