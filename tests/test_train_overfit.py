@@ -1,0 +1,48 @@
+"""odin_tiny overfits one synthetic scene: AP50 >= 0.9 on that scene (slow; CI keeps it)."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from odinseg.cli import main
+from odinseg.train.experiment import load_experiment
+from odinseg.train.loop import train
+
+STEPS = 200
+OVERRIDES = [
+    # one small room, every view in every sample (the validation input is the training input)
+    "data.val_split=train", "data.num_frames=12", "data.max_stride=1", "data.camera_drop_prob=0",
+    "data.batch_size=1", "data.num_workers=1",
+    "augment.crop_size=0", "augment.color_jitter_prob=0", "augment.augment_3d=false",
+    # a smaller odin_tiny: 16 queries, 3 decoder layers, 1 deformable layer
+    "model.decoder.num_queries=16", "model.decoder.layers=3", "model.pixel_decoder.num_layers=1",
+    "optim.lr=3e-4", "optim.warmup_steps=20", "optim.warmup_factor=0.1",
+    f"train.max_steps={STEPS}", "train.val_every=50", "train.checkpoint_every=0", "train.log_every=10",
+    "train.tensorboard=false", "train.seed=0",
+]
+
+
+@pytest.mark.slow
+def test_odin_tiny_overfits_one_synthetic_scene(tmp_path):
+    data = tmp_path / "data"
+    assert main(["synth", "--out", str(data), "--scenes", "1", "--seed", "3", "--frames", "12",
+                 "--height", "96", "--width", "128", "--room-size", "3", "3.5", "--objects", "3", "5",
+                 "--spacing", "0.04", "--val-fraction", "0", "--no-progress"]) == 0
+    config = load_experiment(None, [f"data.root={data}", *OVERRIDES])
+    started = time.perf_counter()
+    result = train(config, tmp_path / "run", show_progress=False)
+    minutes = (time.perf_counter() - started) / 60
+    print(f"overfit: {STEPS} steps in {minutes:.1f} min, {result.metrics}")
+    assert result.step == STEPS
+    assert result.metrics["val/AP50"] >= 0.9, result.metrics
+    # the training checkpoint is an inference checkpoint as well
+    import torch
+    from safetensors.torch import load_file
+
+    from odinseg import load_model
+
+    segmenter = load_model(result.last_checkpoint)
+    saved = load_file(str(result.last_checkpoint / "model.safetensors"))
+    assert all(torch.equal(segmenter.model.state_dict()[k], v) for k, v in saved.items())
