@@ -131,10 +131,12 @@ def knn_brute_force(query: torch.Tensor, reference: torch.Tensor, k: int,
     """
     num_query, num_ref = query.shape[0], reference.shape[0]
     q, r = query.to(torch.float64), reference.to(torch.float64)
-    key = torch.zeros(num_query, num_ref, dtype=torch.float64, device=query.device)
-    for axis in range(3):  # same operations, in the same order, as _distance_key
-        diff = r[None, :, axis] - q[:, None, axis]  # [M,N]
-        key = diff * diff if axis == 0 else key + diff * diff
+    # The same operations, in the same order, as _distance_key.
+    diff = r[None, :, 0] - q[:, None, 0]  # [M,N]
+    key = diff * diff
+    for axis in (1, 2):
+        diff = r[None, :, axis] - q[:, None, axis]
+        key = key + diff * diff
     foreign = query_scene[:, None] != reference_scene[None, :]  # [M,N]
     key = key.masked_fill(foreign, float("inf"))
     order = torch.argsort(key, dim=1, stable=True)  # ties keep ascending index
