@@ -61,6 +61,8 @@ def test_scene_batch_validation():
         ({"depth": good.depth[:, :4]}, "depth"),
         ({"intrinsics": good.intrinsics[:1]}, "intrinsics"),
         ({"cam_to_world": good.cam_to_world.clone().fill_(float("nan"))}, "cam_to_world"),
+        ({"cam_to_world": good.cam_to_world * 2}, "cam_to_world"),  # not rigid
+        ({"intrinsics": good.intrinsics * torch.tensor([[0.0], [1], [1]])}, "intrinsics"),
         ({"view_offsets": torch.tensor([0, 3])}, "view_offsets"),
         ({"view_offsets": torch.tensor([0, 0, 2])}, "view_offsets"),
         ({"point_offsets": torch.tensor([0, 4])}, "point_offsets"),

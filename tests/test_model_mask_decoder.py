@@ -76,6 +76,8 @@ def test_pad_by_offsets():
     assert padding.tolist() == [[False] * 3, [True] * 3, [False, False, True]]
     assert torch.equal(padded[0], values[:3]) and torch.equal(padded[2, :2], values[3:])
     assert (padded[padding] == 0).all()
+    empty, empty_padding = pad_by_offsets(values[:0], torch.tensor([0, 0]))
+    assert empty.shape == (1, 1, 2) and empty_padding.all()
 
 
 def _decoder(**changes) -> MaskDecoder:

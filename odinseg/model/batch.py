@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from odinseg.data.scene import check_intrinsics, check_poses
 from odinseg.errors import InputError
 
 if TYPE_CHECKING:
@@ -106,10 +107,8 @@ class SceneBatch:
                 raise InputError(f"{name}: expected {num_views} views (as rgb), got {tensor.shape[0]}")
             if not tensor.dtype.is_floating_point:
                 raise InputError(f"{name}: expected a floating dtype, got {tensor.dtype}")
-        if not torch.isfinite(self.intrinsics).all() or not torch.isfinite(self.cam_to_world).all():
-            raise InputError("intrinsics/cam_to_world: expected finite values, got NaN/inf")
-        if (self.intrinsics[:, 0, 0] <= 0).any() or (self.intrinsics[:, 1, 1] <= 0).any():
-            raise InputError("intrinsics: expected positive focal lengths fx, fy")
+        check_intrinsics(self.intrinsics)
+        check_poses(self.cam_to_world)
         self.view_offsets = _check_offsets("view_offsets", self.view_offsets, num_views)
         if (self.view_offsets[1:] == self.view_offsets[:-1]).any():
             raise InputError(f"view_offsets: expected every scene to have at least one view, "

@@ -187,11 +187,12 @@ class LinearClassHead(ClassHead):
 def pad_by_offsets(values: torch.Tensor, offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Rows of B scenes, concatenated, as a padded batch.
 
-    values: [N,C]; offsets: [B+1]. Returns ``padded [B,Nmax,C]`` (zeros in padding) and
-    ``padding [B,Nmax]`` bool (True = padding).
+    values: [N,C]; offsets: [B+1]. Returns ``padded [B,W,C]`` (W = max(Nmax, 1), zeros in
+    padding) and ``padding [B,W]`` bool (True = padding).
     """
     counts = offsets.diff()  # [B]
-    batch, width = counts.numel(), int(counts.max()) if counts.numel() else 0
+    # at least one (padding) column, so attention always has a key
+    batch, width = counts.numel(), max(int(counts.max()) if counts.numel() else 0, 1)
     slot = torch.arange(width, device=values.device)  # [Nmax]
     padding = slot[None, :] >= counts[:, None]  # [B,Nmax]
     rows = (offsets[:-1, None] + slot[None, :]).clamp(max=max(values.shape[0] - 1, 0))
