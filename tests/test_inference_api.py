@@ -227,9 +227,8 @@ def test_export_checkpoint_writes_a_shippable_folder(tmp_path, checkpoint, segme
     shipped = export_checkpoint(checkpoint, tmp_path / "shipped", short_edge=120, views_per_pass=12)
     assert sorted(p.name for p in shipped.iterdir()) == ["classes.json", "config.yaml", "inference.yaml",
                                                          "model.safetensors"]
-    loaded = load_model(shipped)
-    assert loaded.config.short_edge == 120 and loaded.config.views_per_pass == 12
-    assert load_model(shipped, short_edge=None).config.short_edge is None  # explicit options win
+    loaded = load_model(shipped, views_per_pass=7)  # explicit options win over inference.yaml
+    assert loaded.config.short_edge == 120 and loaded.config.views_per_pass == 7
     for name, tensor in loaded.model.state_dict().items():
         assert torch.equal(tensor, segmenter.model.state_dict()[name])
     with pytest.raises(InputError, match="no trained weights"):
