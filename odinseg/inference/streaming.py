@@ -1,6 +1,6 @@
 """Segmentation of a live RGB-D stream over a sliding window of views (embodied agents).
 
-    stream = StreamingSegmenter(odinseg.load_model(), window=20)
+    stream = StreamingSegmenter(window=20)        # the shipped model; or StreamingSegmenter(segmenter, ...)
     for rgb, depth, K, pose in camera:
         stream.add_frame(rgb, depth, K, pose)
         objects = stream.instances()      # SceneInstances over the last 20 views, world frame
@@ -34,11 +34,16 @@ class _Frame:
 
 
 class StreamingSegmenter:
-    """3D instances over the last ``window`` frames of a stream, in world coordinates."""
+    """3D instances over the last ``window`` frames of a stream, in world coordinates
+    (``segmenter``: any :class:`Segmenter`; None loads the shipped model)."""
 
-    def __init__(self, segmenter: Segmenter, window: int = 20) -> None:
+    def __init__(self, segmenter: Segmenter | None = None, window: int = 20) -> None:
         if int(window) < 1:
             raise InputError(f"window: expected at least 1 frame, got {window}")
+        if segmenter is None:
+            from odinseg.inference.api import load_model
+
+            segmenter = load_model()
         self.segmenter = segmenter
         self.window = int(window)
         self._frames: deque[_Frame] = deque(maxlen=self.window)
