@@ -151,7 +151,10 @@ def albedo(material: Material, local: np.ndarray) -> np.ndarray:
         cells = np.floor(local / material.scale).sum(axis=1) % 2 == 1
         return np.where(cells[:, None], c1, c0)
     if material.pattern == "noise":
-        field_ = np.sin(local @ material.waves.T + material.phases).mean(axis=1)
+        # elementwise rather than a BLAS product, whose rounding may depend on threading
+        phase = (local[:, 0:1] * material.waves[:, 0] + local[:, 1:2] * material.waves[:, 1]
+                 + local[:, 2:3] * material.waves[:, 2])
+        field_ = np.sin(phase + material.phases).mean(axis=1)
         return np.clip(c0 * (1.0 + material.amplitude * field_[:, None]), 0, 1)
     if material.pattern == "wood":
         across = local[:, material.axis]

@@ -158,11 +158,31 @@ def _legs(parts: list[Part], w: float, d: float, height: float, size: float, ins
 
 
 def build_chair(rng: np.random.Generator) -> Built:
-    w, d = rng.uniform(0.42, 0.56), rng.uniform(0.42, 0.54)
-    seat_h, seat_t = rng.uniform(0.42, 0.5), rng.uniform(0.03, 0.08)
-    back_h, back_t = rng.uniform(0.32, 0.55), rng.uniform(0.03, 0.07)
-    parts: list[Part] = []
-    variant = rng.choice(3, p=[0.55, 0.3, 0.15])
+    variant = rng.choice(5, p=[0.45, 0.22, 0.1, 0.13, 0.1])
+    if variant == 3:  # armchair: upholstered, low and wide
+        w, d = rng.uniform(0.6, 0.9), rng.uniform(0.65, 0.9)
+        seat_h, total_h = rng.uniform(0.36, 0.45), rng.uniform(0.7, 1.0)
+        arm_w, back_t = rng.uniform(0.08, 0.16), rng.uniform(0.1, 0.18)
+        parts: list[Part] = []
+        _box(parts, 0, 0, 0, w - 2 * arm_w, d, seat_h)
+        _box(parts, 0, -d / 2 + back_t / 2, seat_h, w - 2 * arm_w, back_t, total_h - seat_h)
+        for sx in (-1, 1):
+            _box(parts, sx * (w / 2 - arm_w / 2), 0, 0, arm_w, d, seat_h + rng.uniform(0.15, 0.25))
+        return Built(parts, w, d, total_h)
+    if variant == 4:  # bar chair: high round seat, low back
+        r, seat_h = rng.uniform(0.17, 0.22), rng.uniform(0.6, 0.8)
+        parts = []
+        _cyl(parts, 0, 0, 0, r * 1.1, 0.03, "second")
+        _cyl(parts, 0, 0, 0.03, 0.025, seat_h - 0.08, "second")
+        _cyl(parts, 0, 0, seat_h - 0.05, r, 0.05)
+        back_h = rng.uniform(0.0, 0.3)
+        if back_h > 0.08:
+            _box(parts, 0, -r + 0.02, seat_h, 2 * r * 0.8, 0.03, back_h)
+        return Built(parts, 2 * r * 1.1, 2 * r * 1.1, seat_h + max(back_h, 0.0))
+    w, d = rng.uniform(0.4, 0.6), rng.uniform(0.4, 0.58)
+    seat_h, seat_t = rng.uniform(0.4, 0.52), rng.uniform(0.03, 0.08)
+    back_h, back_t = rng.uniform(0.25, 0.6), rng.uniform(0.03, 0.07)
+    parts = []
     if variant == 1:  # office chair: column on a round base
         base_r = min(w, d) / 2
         _cyl(parts, 0, 0, 0, base_r, 0.04, "second")
@@ -193,7 +213,7 @@ def build_table(rng: np.random.Generator, coffee: bool = False) -> Built:
     if coffee:
         w, d = rng.uniform(0.7, 1.3), rng.uniform(0.45, 0.7)
     else:
-        w, d = rng.uniform(0.8, 2.2), rng.uniform(0.6, 1.1)
+        w, d = rng.uniform(0.6, 2.4), rng.uniform(0.5, 1.2)
     leg = rng.uniform(0.04, 0.08)
     _box(parts, 0, 0, h - top_t, w, d, top_t)
     inset = rng.uniform(0.0, 0.06)
@@ -207,7 +227,7 @@ def build_table(rng: np.random.Generator, coffee: bool = False) -> Built:
 
 
 def build_desk(rng: np.random.Generator) -> Built:
-    w, d, h = rng.uniform(1.0, 1.7), rng.uniform(0.55, 0.8), rng.uniform(0.72, 0.77)
+    w, d, h = rng.uniform(0.8, 1.8), rng.uniform(0.5, 0.8), rng.uniform(0.7, 0.78)
     top_t = rng.uniform(0.025, 0.04)
     parts: list[Part] = []
     _box(parts, 0, 0, h - top_t, w, d, top_t)
@@ -267,10 +287,10 @@ def build_sofa(rng: np.random.Generator) -> Built:
 
 def build_cabinet(rng: np.random.Generator, height: float | None = None,
                   depth: float | None = None) -> Built:
-    w = rng.uniform(0.4, 1.0)
-    d = depth if depth is not None else rng.uniform(0.35, 0.6)
-    h = height if height is not None else (rng.uniform(0.5, 0.95) if rng.random() < 0.6
-                                           else rng.uniform(1.2, 2.0))
+    w = rng.uniform(0.3, 1.2)
+    d = depth if depth is not None else rng.uniform(0.3, 0.65)
+    h = height if height is not None else (rng.uniform(0.4, 1.0) if rng.random() < 0.6
+                                           else rng.uniform(1.0, 2.2))
     parts: list[Part] = []
     plinth = 0.06
     _box(parts, 0, -0.01, plinth, w, d - 0.02, h - plinth)
@@ -287,8 +307,8 @@ def build_cabinet(rng: np.random.Generator, height: float | None = None,
 
 
 def build_bookshelf(rng: np.random.Generator, height: float | None = None) -> Built:
-    w, d = rng.uniform(0.6, 1.2), rng.uniform(0.25, 0.4)
-    h = height if height is not None else rng.uniform(1.0, 2.1)
+    w, d = rng.uniform(0.6, 1.6), rng.uniform(0.25, 0.45)
+    h = height if height is not None else (rng.uniform(0.6, 1.0) if rng.random() < 0.3 else rng.uniform(1.0, 2.1))
     t = rng.uniform(0.018, 0.03)
     parts: list[Part] = []
     for sx in (-1, 1):
@@ -302,7 +322,10 @@ def build_bookshelf(rng: np.random.Generator, height: float | None = None) -> Bu
 
 
 def build_refrigerator(rng: np.random.Generator) -> Built:
-    w, d, h = rng.uniform(0.6, 0.9), rng.uniform(0.6, 0.75), rng.uniform(1.5, 1.9)
+    if rng.random() < 0.3:  # under-counter / mini fridge
+        w, d, h = rng.uniform(0.45, 0.6), rng.uniform(0.5, 0.6), rng.uniform(0.6, 0.9)
+    else:
+        w, d, h = rng.uniform(0.6, 0.9), rng.uniform(0.6, 0.75), rng.uniform(1.5, 1.9)
     parts: list[Part] = []
     _box(parts, 0, -0.02, 0, w, d - 0.04, h)
     split = h * rng.uniform(0.3, 0.4)
@@ -334,7 +357,11 @@ def build_toilet(rng: np.random.Generator) -> Built:
 def build_sink(rng: np.random.Generator) -> Built:
     parts: list[Part] = []
     w, d = rng.uniform(0.45, 0.65), rng.uniform(0.38, 0.5)
-    if rng.random() < 0.5:  # pedestal
+    variant = rng.random()
+    if variant < 0.3:  # wall-hung basin (placed with its bottom above the floor)
+        h = rng.uniform(0.16, 0.25)
+        _box(parts, 0, 0, 0, w, d, h)
+    elif variant < 0.65:  # pedestal
         h = rng.uniform(0.8, 0.88)
         _cyl(parts, 0, -d / 2 + 0.12, 0, rng.uniform(0.07, 0.1), h - 0.18)
         _box(parts, 0, 0, h - 0.18, w, d, 0.18)
@@ -358,7 +385,7 @@ def build_kitchen_sink(rng: np.random.Generator) -> Built:
 
 
 def build_bathtub(rng: np.random.Generator) -> Built:
-    length, w, h = rng.uniform(1.5, 1.8), rng.uniform(0.7, 0.8), rng.uniform(0.45, 0.6)
+    length, w, h = rng.uniform(1.2, 1.9), rng.uniform(0.65, 0.85), rng.uniform(0.4, 0.65)
     rim, bottom = rng.uniform(0.06, 0.1), rng.uniform(0.1, 0.15)
     parts: list[Part] = []
     # long axis along x so that it can go against a wall with its long side
@@ -431,7 +458,7 @@ def build_otherfurniture(rng: np.random.Generator) -> Built:
 
 
 def build_door(rng: np.random.Generator) -> Built:
-    w, h, t = rng.uniform(0.75, 1.0), rng.uniform(1.95, 2.15), rng.uniform(0.03, 0.05)
+    w, h, t = rng.uniform(0.7, 1.2), rng.uniform(1.95, 2.3), rng.uniform(0.03, 0.05)
     trim_w = rng.uniform(0.05, 0.09)
     parts: list[Part] = []
     _box(parts, 0, -0.05 + t / 2, 0, w, t, h)
@@ -451,7 +478,10 @@ def _shifted(parts: list[Part], dy: float, dz: float = 0.0) -> list[Part]:
 
 def build_window(rng: np.random.Generator) -> Built:
     """Frame, glass and bars; built with the back at y = 0, then centred."""
-    w, h = rng.uniform(0.6, 1.6), rng.uniform(0.8, 1.5)
+    if rng.random() < 0.3:  # small window
+        w, h = rng.uniform(0.4, 1.0), rng.uniform(0.4, 0.9)
+    else:
+        w, h = rng.uniform(0.6, 1.8), rng.uniform(0.8, 1.6)
     depth, bar = rng.uniform(0.04, 0.08), rng.uniform(0.04, 0.07)
     parts: list[Part] = []
     sill = rng.random() < 0.5
@@ -473,7 +503,7 @@ def build_window(rng: np.random.Generator) -> Built:
 
 
 def build_picture(rng: np.random.Generator) -> Built:
-    w, h, t = rng.uniform(0.3, 1.2), rng.uniform(0.25, 0.9), rng.uniform(0.015, 0.04)
+    w, h, t = rng.uniform(0.2, 1.4), rng.uniform(0.2, 1.1), rng.uniform(0.015, 0.04)
     frame = rng.uniform(0.01, 0.05)
     parts: list[Part] = []
     _box(parts, 0, t / 2, 0, w, t, h, "frame")
@@ -530,8 +560,8 @@ def _overlap_1d(a0: float, a1: float, b0: float, b1: float) -> bool:
 def _rect_corners(box: tuple) -> np.ndarray:
     cx, cy, hx, hy, yaw = box[:5]
     c, s = math.cos(yaw), math.sin(yaw)
-    local = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
-    return local @ np.array([[c, s], [-s, c]]) + np.array([cx, cy])
+    lx, ly = np.array([-hx, hx, hx, -hx]), np.array([-hy, -hy, hy, hy])
+    return np.stack([cx + c * lx - s * ly, cy + s * lx + c * ly], axis=1)
 
 
 def boxes_overlap(a: tuple, b: tuple) -> bool:
@@ -542,7 +572,8 @@ def boxes_overlap(a: tuple, b: tuple) -> bool:
     ca, cb = _rect_corners(a), _rect_corners(b)
     for yaw in (a[4], b[4]):
         for axis in (np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])):
-            pa, pb = ca @ axis, cb @ axis
+            pa = ca[:, 0] * axis[0] + ca[:, 1] * axis[1]
+            pb = cb[:, 0] * axis[0] + cb[:, 1] * axis[1]
             if not _overlap_1d(pa.min(), pa.max(), pb.min(), pb.max()):
                 return False
     return True
@@ -687,11 +718,11 @@ def _free_standing(b: _Builder, built: Built, label: str, *, tries: int = 30, ma
 
 
 def _row_against_wall(b: _Builder, builds: list[Built], label: str, *, gap: float = 0.0,
-                      jitter: float = 0.08, tries: int = 30) -> list[int]:
+                      jitter: float = 0.08, tries: int = 30, z0: float = 0.0) -> list[int]:
     """Several objects of one class side by side along a wall, touching when gap = 0."""
     total = sum(bt.width for bt in builds) + gap * (len(builds) - 1)
     materials = {slot: slot_material(b.rng, _slot_family(label, slot))
-                 for slot in {p[3] for bt in builds for p in bt.parts}}
+                 for slot in sorted({p[3] for bt in builds for p in bt.parts})}  # sorted: no hash order
     group = b.new_group()
     for _ in range(tries):
         wall = int(b.rng.integers(0, 4))
@@ -704,8 +735,8 @@ def _row_against_wall(b: _Builder, builds: list[Built], label: str, *, gap: floa
             x, y, yaw = b.wall_pose(wall, s + bt.width / 2, bt.depth / 2)
             boxes.append((bt, x, y, yaw))
             s += bt.width + gap
-        if all(b.free(b.box_of(bt, x, y, yaw)) for bt, x, y, yaw in boxes):
-            return [b.add(bt, label, x, y, yaw, 0.0, group, materials, jitter)
+        if all(b.free(b.box_of(bt, x, y, yaw, z0), floor_object=z0 < 0.5) for bt, x, y, yaw in boxes):
+            return [b.add(bt, label, x, y, yaw, z0, group, materials, jitter)
                     for bt, x, y, yaw in boxes]
     return []
 
@@ -752,6 +783,8 @@ def _chairs_around(b: _Builder, table: int, count: int) -> list[int]:
 
 def _door(b: _Builder) -> None:
     built = build_door(b.rng)
+    if built.height > b.size[2] - 0.05:
+        return
     index = _against_wall(b, built, "door", tries=40, floor_object=True)
     if index is not None:
         x, y, _, _, yaw = b.objects[index].box[:5]
@@ -765,8 +798,10 @@ def _window_with_curtains(b: _Builder, curtains: bool) -> None:
     rng = b.rng
     built = build_window(rng)
     lz = float(b.size[2])
-    sill = rng.uniform(0.7, 1.0)
-    if sill + built.height > lz - 0.15:
+    sill = rng.uniform(0.6, 1.0) if built.height > 0.9 else rng.uniform(0.8, 1.7)
+    if sill + built.height > lz - 0.1:
+        sill = lz - 0.1 - built.height
+    if sill < 0.3:
         return
     index = _against_wall(b, built, "window", z0=sill, floor_object=False)
     if index is None or not curtains:
@@ -792,7 +827,7 @@ def _window_with_curtains(b: _Builder, curtains: bool) -> None:
 def _pictures(b: _Builder, count: int) -> None:
     for _ in range(count):
         built = build_picture(b.rng)
-        z0 = b.rng.uniform(1.2, 1.9) - built.height / 2
+        z0 = max(0.5, b.rng.uniform(1.0, 2.0) - built.height / 2)
         if z0 + built.height < b.size[2] - 0.1:
             _against_wall(b, built, "picture", z0=z0, floor_object=False)
 
@@ -823,9 +858,13 @@ def _bathroom(b: _Builder) -> None:
                 b.add(curtain, "shower curtain", cx, cy, yaw, bottom)
         break
     _against_wall(b, build_toilet(rng), "toilet")
-    _against_wall(b, build_sink(rng), "sink")
+    sink = build_sink(rng)
+    _against_wall(b, sink, "sink", z0=rng.uniform(0.62, 0.72) if sink.height < 0.5 else 0.0,
+                  floor_object=sink.height > 0.5)
     if rng.random() < 0.6:
         _against_wall(b, build_cabinet(rng), "cabinet")
+    if rng.random() < 0.3:
+        _wall_cabinets(b)
 
 
 def _kitchen(b: _Builder) -> None:
@@ -844,9 +883,20 @@ def _kitchen(b: _Builder) -> None:
     height, depth = rng.uniform(0.6, 0.9), rng.uniform(0.4, 0.6)
     _row_against_wall(b, [build_cabinet(rng, height, depth) for _ in range(int(rng.integers(2, 5)))],
                       "cabinet")
+    if rng.random() < 0.7:
+        _wall_cabinets(b)
     table = _free_standing(b, build_table(rng), "table")
     if table is not None:
         _chairs_around(b, table, int(rng.integers(2, 5)))
+
+
+def _wall_cabinets(b: _Builder) -> None:
+    """A row of upper cabinets hung on a wall (kitchens, bathrooms, offices)."""
+    rng = b.rng
+    height, depth = rng.uniform(0.5, 0.8), rng.uniform(0.3, 0.38)
+    z0 = min(rng.uniform(1.35, 1.6), float(b.size[2]) - height - 0.1)
+    _row_against_wall(b, [build_cabinet(rng, height, depth) for _ in range(int(rng.integers(1, 4)))],
+                      "cabinet", z0=z0)
 
 
 def _bedroom(b: _Builder) -> None:
@@ -947,6 +997,8 @@ def _office(b: _Builder) -> None:
         table = _free_standing(b, build_table(rng), "table")
         if table is not None:
             _chairs_around(b, table, int(rng.integers(2, 5)))
+    if rng.random() < 0.25:
+        _wall_cabinets(b)
 
 
 def _conference(b: _Builder) -> None:
@@ -966,7 +1018,7 @@ _RECIPES: dict[str, Callable[[_Builder], None]] = {
     "bathroom": _bathroom, "conference": _conference,
 }
 _FILLERS: tuple[tuple[str, float], ...] = (
-    ("chair", 0.3), ("otherfurniture", 0.2), ("cabinet", 0.15), ("picture", 0.15),
+    ("chair", 0.22), ("otherfurniture", 0.28), ("cabinet", 0.15), ("picture", 0.15),
     ("table", 0.08), ("bookshelf", 0.07), ("desk", 0.05),
 )
 
@@ -1078,7 +1130,7 @@ def generate_layout(rng: np.random.Generator, config: LayoutConfig | None = None
     target = int(np.clip(round(size[0] * size[1] * config.objects_per_m2), config.min_objects,
                          config.max_objects))
     _door(b)
-    if rng.random() < 0.4:
+    if rng.random() < 0.25:
         _door(b)
     for _ in range(int(rng.integers(1, 3))):
         _window_with_curtains(b, curtains=rng.random() < 0.6)

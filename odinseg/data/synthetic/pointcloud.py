@@ -83,10 +83,14 @@ def _cylinder_samples(rng: np.random.Generator, prim: Primitive, spacing: float
     return np.concatenate(points), np.concatenate(normals)
 
 
+def _rotate_z(xyz: np.ndarray, yaw: float) -> np.ndarray:
+    """Rotate [N,3] about +z, elementwise (a BLAS product's rounding may depend on threading)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.stack([c * xyz[:, 0] - s * xyz[:, 1], s * xyz[:, 0] + c * xyz[:, 1], xyz[:, 2]], axis=1)
+
+
 def _to_world(prim: Primitive, local: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    c, s = math.cos(prim.yaw), math.sin(prim.yaw)
-    rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return local @ rotation.T + prim.center, normal @ rotation.T
+    return _rotate_z(local, prim.yaw) + prim.center, _rotate_z(normal, prim.yaw)
 
 
 def sample_surfaces(layout: Layout, spacing: float, rng: np.random.Generator

@@ -202,6 +202,13 @@ def _room_exit(layout: Layout, origin: np.ndarray, dirs: np.ndarray, faces: dict
 _EDGES = [(i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1]
 
 
+def _pixels(camera: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """Camera-frame points [...,3] (z > 0) -> pixel coordinates [...,2]."""
+    x, y = camera[..., 0] / camera[..., 2], camera[..., 1] / camera[..., 2]
+    return np.stack([intrinsics[0, 0] * x + intrinsics[0, 1] * y + intrinsics[0, 2],
+                     intrinsics[1, 1] * y + intrinsics[1, 2]], axis=-1)
+
+
 def _clipped_rect(corners: np.ndarray, near: float, intrinsics: np.ndarray, height: int,
                   width: int) -> tuple[int, int, int, int]:
     """Pixel rectangle bounding the projection of a box (camera-frame corners [8,3]) clipped
@@ -216,7 +223,7 @@ def _clipped_rect(corners: np.ndarray, near: float, intrinsics: np.ndarray, heig
     clipped = np.concatenate(points)
     if clipped.shape[0] == 0:
         return 0, -1, 0, -1
-    uv = clipped[:, :2] / clipped[:, 2:3] @ intrinsics[:2, :2].T + intrinsics[:2, 2]
+    uv = _pixels(clipped, intrinsics)
     u0, u1 = max(0, math.floor(uv[:, 0].min())), min(width - 1, math.ceil(uv[:, 0].max()))
     v0, v1 = max(0, math.floor(uv[:, 1].min())), min(height - 1, math.ceil(uv[:, 1].max()))
     return u0, u1, v0, v1
@@ -236,7 +243,8 @@ def screen_rects(layout: Layout, cam_to_world: np.ndarray, intrinsics: np.ndarra
     """
     g = layout.geometry
     rotation, center = cam_to_world[:3, :3], cam_to_world[:3, 3]
-    corners = (g["corners"] - center) @ rotation  # camera frame [P,8,3]
+    # camera frame [P,8,3], elementwise (no BLAS: its rounding may depend on threading)
+    corners = sum((g["corners"][..., i:i + 1] - center[i]) * rotation[i] for i in range(3))
     z = corners[..., 2]
     visible = (z > 0).any(axis=1)
     # distance from the camera centre to each bounding box
@@ -251,7 +259,7 @@ def screen_rects(layout: Layout, cam_to_world: np.ndarray, intrinsics: np.ndarra
     rects = np.tile(np.array([0, width - 1, 0, height - 1]), (len(z), 1))
     simple = visible & (z >= near[:, None]).all(axis=1) & (near > 1e-9)
     with np.errstate(divide="ignore", invalid="ignore"):
-        uv = corners[..., :2] / corners[..., 2:3] @ intrinsics[:2, :2].T + intrinsics[:2, 2]
+        uv = _pixels(corners, intrinsics)
     lo, hi = np.floor(uv.min(axis=1)), np.ceil(uv.max(axis=1))
     rects[simple, 0] = np.maximum(0, lo[simple, 0])
     rects[simple, 1] = np.minimum(width - 1, hi[simple, 0])

@@ -46,10 +46,11 @@ def instance_views(scene, min_pixels: int = 20) -> dict[int, dict]:
         fully = False
         for v in range(frames.shape[0]):
             R, t = poses[v, :3, :3], poses[v, :3, 3]
-            cam = (xyz - t) @ R  # world -> camera
+            cam = np.einsum("ni,ij->nj", xyz - t, R)  # world -> camera (einsum: no BLAS rounding)
             if (cam[:, 2] <= 0).any():
                 continue
-            uv = cam[:, :2] / cam[:, 2:3] @ K[v, :2, :2].T + K[v, :2, 2]
+            x, y = cam[:, 0] / cam[:, 2], cam[:, 1] / cam[:, 2]
+            uv = np.stack([K[v, 0, 0] * x + K[v, 0, 1] * y + K[v, 0, 2], K[v, 1, 1] * y + K[v, 1, 2]], 1)
             if ((uv[:, 0] >= -0.5) & (uv[:, 0] < width - 0.5) & (uv[:, 1] >= -0.5)
                     & (uv[:, 1] < height - 0.5)).all():
                 fully = True
