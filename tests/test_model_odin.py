@@ -107,6 +107,11 @@ def test_empty_depth_views_and_empty_levels_give_finite_outputs():
     loss = out.class_logits.sum() + sum(m.sum() for m in out.mask_logits)
     loss.backward()
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+    # a batch whose only scene has no token at strides 8/16/32
+    alone = dataclasses.replace(scene_batch((2,)), depth=depth[3:])
+    with torch.no_grad():
+        out = model.eval()(alone)
+    assert torch.isfinite(out.class_logits).all() and torch.isfinite(out.mask_logits[0]).all()
 
 
 def test_scene_without_depth_is_an_input_error(model):

@@ -118,6 +118,8 @@ def transfer_to_targets(
     per-voxel ``source_feats [N,C]`` by IDW kNN; identity when the targets are ``source``."""
     if targets.from_sensor and source.voxel_xyz is targets.voxel_xyz:
         return source_feats
+    if source.num_voxels == 0:  # no reading at this stride in the whole batch: nothing to read
+        return source_feats.new_zeros(targets.voxel_xyz.shape[0], source_feats.shape[1])
     return interpolate_idw(source.voxel_xyz, source_feats, targets.voxel_xyz, k,
                            src_offsets=source.voxel_offsets, dst_offsets=targets.voxel_offsets)
 
