@@ -341,3 +341,14 @@ def test_bad_configs_raise_one_line_errors(changes, match):
     with pytest.raises(InputError, match=match) as info:
         generate(0, 0, small_config(**changes))
     assert "\n" not in str(info.value)
+
+
+def test_superpoints_rarely_cross_instances(clean_scene):
+    from odinseg.data.synthetic.stats import segment_purity
+
+    instance = clean_scene.scene.instance_points.numpy()
+    raw = segment_purity(clean_scene.raw_segments, instance)
+    # measured over 12 default scenes: 0.64% of segments, 0.10% of points
+    assert raw["crossing_points"] < 0.01 and raw["crossing_segments"] < 0.03
+    assert segment_purity(clean_scene.scene.segments.numpy(), instance)["crossing_segments"] == 0.0
+    assert 200 < raw["num_segments"] < instance.shape[0] / 20
