@@ -136,3 +136,13 @@ def test_bad_arguments_give_one_line_errors(tmp_path, capsys, flags, message):
 def test_existing_scene_folders_need_overwrite(dataset, capsys):
     assert main(["synth", "--out", str(dataset), "--scenes", "1", "--seed", "4", *TINY]) == 2
     assert "--overwrite" in capsys.readouterr().err
+
+
+def test_command_module_is_light():
+    import subprocess
+    import sys
+
+    code = ("import sys, odinseg.data.synthetic.cli; "
+            "print([m for m in ('numpy', 'torch', 'scipy') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

@@ -3,34 +3,37 @@
 ``generate_scene(index, seed, config)`` returns an ``odinseg.data.Scene`` (views with exact
 per-pixel labels, a ScanNet-like target cloud with labels and superpoints);
 ``write_dataset`` writes many in the ScanNet export layout (``odinseg synth``).
+
+Names resolve lazily, so that importing the ``odinseg synth`` command module stays light.
 """
 
 from __future__ import annotations
 
-from odinseg.data.synthetic.generate import (
-    GeneratedScene,
-    SynthConfig,
-    generate,
-    generate_scene,
-    scannet_intrinsics,
-    scene_name,
-    split_segments,
-)
-from odinseg.data.synthetic.layout import Layout, LayoutConfig, generate_layout
-from odinseg.data.synthetic.sensor import SensorConfig
-from odinseg.data.synthetic.trajectory import TrajectoryConfig
+import importlib
+from typing import Any
 
-__all__ = [
-    "GeneratedScene",
-    "Layout",
-    "LayoutConfig",
-    "SensorConfig",
-    "SynthConfig",
-    "TrajectoryConfig",
-    "generate",
-    "generate_layout",
-    "generate_scene",
-    "scannet_intrinsics",
-    "scene_name",
-    "split_segments",
-]
+_EXPORTS: dict[str, str] = {
+    "GeneratedScene": "generate",
+    "SynthConfig": "generate",
+    "generate": "generate",
+    "generate_scene": "generate",
+    "scannet_intrinsics": "generate",
+    "scene_name": "generate",
+    "split_segments": "generate",
+    "Layout": "layout",
+    "LayoutConfig": "layout",
+    "generate_layout": "layout",
+    "SensorConfig": "sensor",
+    "TrajectoryConfig": "trajectory",
+    "write_dataset": "dataset",
+    "scene_statistics": "stats",
+    "class_guessing_accuracy": "stats",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"odinseg.data.synthetic.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module 'odinseg.data.synthetic' has no attribute {name!r}")
