@@ -34,7 +34,7 @@ def _timed(fn):
 def scene_stages(seed: int) -> dict:
     """One default scene, stage by stage (the same steps as ``generate``)."""
     from odinseg.data.synthetic import SynthConfig, generate
-    from odinseg.data.synthetic.generate import scannet_intrinsics
+    from odinseg.data.synthetic.generator import scannet_intrinsics
     from odinseg.data.synthetic.layout import generate_layout
     from odinseg.data.synthetic.pointcloud import build_point_cloud
     from odinseg.data.synthetic.render import render_view
@@ -70,7 +70,7 @@ def scene_stages(seed: int) -> dict:
 
 
 def render_rates(seed: int, frames: int = 10) -> dict:
-    from odinseg.data.synthetic.generate import scannet_intrinsics
+    from odinseg.data.synthetic.generator import scannet_intrinsics
     from odinseg.data.synthetic.layout import generate_layout
     from odinseg.data.synthetic.render import (
         cast_rays_reference,

@@ -19,7 +19,7 @@ from odinseg.data.synthetic import (
     generate_layout,
 )
 from odinseg.data.synthetic.appearance import Material
-from odinseg.data.synthetic.generate import scannet_intrinsics
+from odinseg.data.synthetic.generator import scannet_intrinsics
 from odinseg.data.synthetic.layout import Layout, Primitive, SceneObject, boxes_overlap
 from odinseg.data.synthetic.render import cast_rays_reference, cast_view, pixel_rays, render_view
 from odinseg.data.synthetic.trajectory import handheld_trajectory, look_at

@@ -7,7 +7,7 @@ import torch
 
 from odinseg.data.scene import Scene
 from odinseg.data.synthetic import LayoutConfig, generate_layout
-from odinseg.data.synthetic.generate import scannet_intrinsics, split_segments
+from odinseg.data.synthetic.generator import scannet_intrinsics, split_segments
 from odinseg.data.synthetic.pointcloud import hidden_mask, hidden_mask_reference, sample_surfaces
 from odinseg.data.synthetic.stats import (
     class_guessing_accuracy,

@@ -13,13 +13,13 @@ import importlib
 from typing import Any
 
 _EXPORTS: dict[str, str] = {
-    "GeneratedScene": "generate",
-    "SynthConfig": "generate",
-    "generate": "generate",
-    "generate_scene": "generate",
-    "scannet_intrinsics": "generate",
-    "scene_name": "generate",
-    "split_segments": "generate",
+    "GeneratedScene": "generator",
+    "SynthConfig": "generator",
+    "generate": "generator",
+    "generate_scene": "generator",
+    "scannet_intrinsics": "generator",
+    "scene_name": "generator",
+    "split_segments": "generator",
     "Layout": "layout",
     "LayoutConfig": "layout",
     "generate_layout": "layout",

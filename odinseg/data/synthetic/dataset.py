@@ -17,7 +17,7 @@ import logging
 import shutil
 from pathlib import Path
 
-from odinseg.data.synthetic.generate import SynthConfig, generate, scene_name
+from odinseg.data.synthetic.generator import SynthConfig, generate, scene_name
 from odinseg.errors import InputError
 
 logger = logging.getLogger(__name__)
