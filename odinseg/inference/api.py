@@ -90,40 +90,54 @@ def _image_tensor(rgb) -> torch.Tensor:
     return rgb.contiguous()
 
 
+def _pairwise_iou(masks: torch.Tensor, chunk: int = 1 << 16) -> torch.Tensor:
+    """masks: [K,M] bool -> [K,K] float64 IoU (intersections by matrix products over point
+    chunks; float32 sums are exact below 2**24 points per chunk)."""
+    inter = torch.zeros(masks.shape[0], masks.shape[0], dtype=torch.float64)
+    for start in range(0, masks.shape[1], chunk):
+        block = masks[:, start:start + chunk].to(torch.float32)  # [K,chunk]
+        inter += (block @ block.T).to(torch.float64)
+    sizes = masks.sum(1).to(torch.float64)
+    union = sizes[:, None] + sizes[None, :] - inter
+    return torch.where(union > 0, inter / union.clamp_min(1), torch.zeros_like(inter))
+
+
 def _merge_passes(passes: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]], merge_iou: float
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Merge the instances of several passes over the same target points.
 
     passes: per pass (masks [K,M] bool, classes [K], scores [K]). Greedy in descending score:
-    an instance joins the first kept instance of its class whose mask (seed mask) overlaps it
-    by IoU > merge_iou, unless that group already holds a member of the same pass. A group's
-    mask is the majority vote of its members, its score the sum of their scores divided by
-    the number of passes (an object found in every pass keeps its score).
+    an instance joins the first group (in creation order) of its class whose seed mask
+    overlaps it by IoU > merge_iou, unless that group already holds a member of the same
+    pass; otherwise it seeds a new group. A group's mask is the majority vote of its members,
+    its score the sum of their scores divided by the number of passes (an object found in
+    every pass keeps its score).
     """
     masks = torch.cat([p[0] for p in passes])
     classes = torch.cat([p[1] for p in passes])
     scores = torch.cat([p[2] for p in passes])
-    source = torch.cat([torch.full((p[0].shape[0],), i) for i, p in enumerate(passes)])
-    order = torch.argsort(-scores, stable=True).tolist()
-    sizes = masks.sum(1).to(torch.float64)
-    seeds: list[int] = []
+    source = torch.cat([torch.full((p[0].shape[0],), i) for i, p in enumerate(passes)]).tolist()
     members: list[list[int]] = []
-    for i in order:
-        best = None
-        for g, seed in enumerate(seeds):
-            if int(classes[seed]) != int(classes[i]) or any(int(source[m]) == int(source[i]) for m in members[g]):
-                continue
-            inter = float((masks[seed] & masks[i]).sum())
-            union = float(sizes[seed] + sizes[i]) - inter
-            if union > 0 and inter / union > merge_iou:
-                best = g
-                break
-        if best is None:
-            seeds.append(i)
-            members.append([i])
-        else:
-            members[best].append(i)
-    out_masks = torch.stack([masks[m].sum(0) * 2 > len(m) for m in members]) if members else masks[:0]
+    for c in torch.unique(classes).tolist():
+        rows = torch.nonzero(classes == c).flatten()
+        rows = rows[torch.argsort(-scores[rows], stable=True)]  # this class, descending score
+        iou = _pairwise_iou(masks[rows]).tolist()
+        seeds: list[int] = []  # local index of each group's seed
+        groups: list[list[int]] = []
+        for i in range(len(rows)):
+            for seed, group in zip(seeds, groups):
+                if iou[seed][i] > merge_iou and all(source[int(rows[m])] != source[int(rows[i])] for m in group):
+                    group.append(i)
+                    break
+            else:
+                seeds.append(i)
+                groups.append([i])
+        members += [[int(rows[m]) for m in group] for group in groups]
+    if not members:
+        return masks[:0], classes[:0], scores[:0].float()
+    out_masks = torch.empty(len(members), masks.shape[1], dtype=torch.bool)
+    for g, m in enumerate(members):
+        out_masks[g] = masks[m[0]] if len(m) == 1 else masks[m].sum(0, dtype=torch.int32) * 2 > len(m)
     out_scores = torch.tensor([float(scores[m].sum()) / len(passes) for m in members], dtype=torch.float32)
     out_classes = torch.tensor([int(classes[m[0]]) for m in members], dtype=torch.int64)
     return out_masks, out_classes, out_scores
