@@ -51,10 +51,6 @@ class TargetTokens:
     from_sensor: bool
     segmented: bool
 
-    @property
-    def num_scenes(self) -> int:
-        return len(self.num_tokens)
-
 
 def voxel_segments(segments: torch.Tensor, point_to_voxel: torch.Tensor, num_voxels: int) -> torch.Tensor:
     """Segment id of each voxel: the smallest id among its points. [M], [M] -> [num_voxels]."""

@@ -1,0 +1,171 @@
+"""Model benchmark: ODIN forward time and peak memory on CPU, 3D mode vs 2D-only mode.
+
+    python benchmarks/model.py [--presets odin_tiny,odin_r50] [--views 5,25,90]
+                               [--r50-views 5,25] [--height 240 --width 320] [--json OUT]
+
+For each preset (random weights, eval mode, no_grad, ``--threads`` torch threads) and each
+view count V: one posed RGB-D sequence of V views at H x W of a 6 x 5 x 3 m box room
+(cameras on a loop, depth by ray casting; ``benchmarks/geometry.py``'s room), no mesh
+(targets = the 2 cm sensor voxels). Timed: the full 3D forward, and the same model in 2D
+mode on the same V images (``mode="2d"``, every 3D layer skipped). Goals: 3D / 2D <= 1.6 at
+25 views; time linear in V (t(V) / t(25) against V / 25). Each view count runs in two fresh
+processes (3D first, 2D first) after an untimed 2-view warm-up; in each, after the first
+forward 3D and 2D alternate (``--rounds``) so both modes see the same load, and the minimum
+time is reported. Peak memory (the first forward of a process) = peak RSS minus RSS before
+it (VmHWM, reset through /proc/self/clear_refs; Linux only, else null). Parameter counts
+per component are listed for odin_tiny, odin_r50 and odin_swin_b. On shared cores use
+``--threads 1``: a second thread waiting for a busy core makes small ops many times slower.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import multiprocessing
+import os
+import platform
+import sys
+from pathlib import Path
+
+_HERE = Path(__file__).resolve().parent
+
+
+def _geometry_bench():
+    """benchmarks/geometry.py (its room generator and RSS measurement are reused)."""
+    spec = importlib.util.spec_from_file_location("odinseg_bench_geometry", _HERE / "geometry.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _config(preset: str):
+    from odinseg.model import presets
+
+    return getattr(presets, preset)()
+
+
+def _batch(views: int, height: int, width: int, seed: int = 0):
+    import torch
+
+    from odinseg.model.batch import SceneBatch
+
+    depth, intrinsics, poses = _geometry_bench()._room_views(views, height, width)
+    gen = torch.Generator().manual_seed(seed)
+    rgb = torch.randint(0, 256, (views, 3, height, width), dtype=torch.uint8, generator=gen)
+    return SceneBatch(rgb, depth, intrinsics, poses, torch.tensor([0, views]))
+
+
+def _forward_job(job: dict) -> dict:
+    """Timed forwards in a fresh process (job: preset, views, first, height, width, threads,
+    rounds). The ``first`` mode's first forward gives its peak memory; then ``rounds`` times
+    3D and 2D alternate, so both modes see the same load on the shared cores."""
+    import torch
+
+    torch.set_num_threads(job["threads"])
+    from odinseg.model.odin import ODIN
+
+    torch.manual_seed(0)
+    model = ODIN(_config(job["preset"])).eval()
+    measured = _geometry_bench()._measured
+    other = "2d" if job["first"] == "3d" else "3d"
+    times: dict[str, list[float]] = {"3d": [], "2d": []}
+    with torch.no_grad():
+        warm = _batch(2, job["height"], job["width"], seed=1)
+        model(warm, mode="3d"), model(warm, mode="2d")
+        batch = _batch(job["views"], job["height"], job["width"])
+        out, seconds, extra = measured(lambda: model(batch, mode=job["first"]))
+        times[job["first"]].append(seconds)
+        for _ in range(job["rounds"]):
+            for mode in (other, job["first"]):
+                times[mode].append(measured(lambda mode=mode: model(batch, mode=mode))[1])
+    tokens = out.mask_logits[0].shape[-1] if out.is_3d else None
+    return {**job, "times": times, "peak_extra_mib": extra, "target_tokens": tokens}
+
+
+def _run(job: dict) -> dict:
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(1) as pool:
+        return pool.apply(_forward_job, (job,))
+
+
+def parameter_counts(preset: str) -> dict[str, int]:
+    import torch
+
+    from odinseg.model.odin import ODIN
+
+    with torch.device("meta"):  # shapes only: no memory, no initialisation cost
+        model = ODIN(_config(preset))
+    counts = {name: sum(p.numel() for p in child.parameters()) for name, child in model.named_children()}
+    counts["total"] = sum(p.numel() for p in model.parameters())
+    return counts
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--presets", default="odin_tiny,odin_r50")
+    parser.add_argument("--views", default="5,25,90", help="view counts for odin_tiny (and others)")
+    parser.add_argument("--r50-views", default="5,25", help="view counts for odin_r50 / odin_swin_b "
+                        "(90 views of R50 take minutes on 2 shared cores)")
+    parser.add_argument("--height", type=int, default=240)
+    parser.add_argument("--width", type=int, default=320)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=1, help="extra 3D/2D forward pairs per process; "
+                        "the minimum time over both processes is reported (the cores are shared)")
+    parser.add_argument("--json", default=None, help="write the results here")
+    args = parser.parse_args(argv)
+    sys.path.insert(0, str(_HERE.parent))
+
+    results: dict = {
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "threads": args.threads,
+                    "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None},
+        "input": {"height": args.height, "width": args.width},
+        "parameters": {p: parameter_counts(p) for p in ("odin_tiny", "odin_r50", "odin_swin_b")},
+        "runs": [], "summary": {},
+    }
+    print("parameters per component (millions)")
+    for preset, counts in results["parameters"].items():
+        print(f"  {preset:12s} " + "  ".join(f"{k} {v / 1e6:.2f}" for k, v in counts.items()))
+
+    print(f"\nforward, {args.height}x{args.width}, {args.threads} threads (seconds, peak extra MiB)")
+    for preset in args.presets.split(","):
+        view_counts = [int(v) for v in (args.views if preset == "odin_tiny" else args.r50_views).split(",")]
+        rows = {}
+        for views in view_counts:
+            runs = {first: _run({"preset": preset, "views": views, "first": first, "height": args.height,
+                                 "width": args.width, "threads": args.threads, "rounds": args.rounds})
+                    for first in ("3d", "2d")}
+            for mode in ("3d", "2d"):
+                all_times = runs["3d"]["times"][mode] + runs["2d"]["times"][mode]
+                row = {"preset": preset, "views": views, "mode": mode, "seconds": min(all_times),
+                       "all_seconds": all_times, "peak_extra_mib": runs[mode]["peak_extra_mib"],
+                       "target_tokens": runs["3d"]["target_tokens"] if mode == "3d" else None}
+                rows[(views, mode)] = row
+                results["runs"].append(row)
+                mib = row["peak_extra_mib"]
+                print(f"  {preset:10s} V={views:3d} {mode}: {row['seconds']:8.2f} s  "
+                      f"{'-' if mib is None else f'{mib:8.0f}'} MiB"
+                      + (f"  ({row['target_tokens']} target tokens)" if mode == "3d" else ""), flush=True)
+        summary = {}
+        base_views = 25 if 25 in view_counts else view_counts[len(view_counts) // 2]
+        for views in view_counts:
+            t3, t2 = rows[(views, "3d")]["seconds"], rows[(views, "2d")]["seconds"]
+            summary[f"ratio_3d_over_2d_at_{views}"] = t3 / t2
+            summary[f"time_3d_{views}_over_{base_views}"] = t3 / rows[(base_views, "3d")]["seconds"]
+            summary[f"views_{views}_over_{base_views}"] = views / base_views
+        results["summary"][preset] = summary
+        print(f"  {preset}: 3D/2D " + ", ".join(f"V={v}: {summary[f'ratio_3d_over_2d_at_{v}']:.2f}x"
+                                                 for v in view_counts)
+              + " (goal <= 1.6 at 25); 3D time vs views: "
+              + ", ".join(f"V={v}: {summary[f'time_3d_{v}_over_{base_views}']:.2f} "
+                          f"(linear {summary[f'views_{v}_over_{base_views}']:.2f})" for v in view_counts))
+    results["machine"]["load_average_end"] = os.getloadavg() if hasattr(os, "getloadavg") else None
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+        print(f"\nwrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
