@@ -112,6 +112,12 @@ def test_image_in_2d_mode(tmp_path, checkpoint, scene, capsys):
     assert segment([str(image), "--out", str(tmp_path / "x"), "--mode", "3d"], checkpoint) == 2
     line = one_line_error(capsys)
     assert "photo.png" in line and "--mode 2d" in line
+    # --mode 2d on a scene: every frame on its own
+    folder = write_scannet_scene(scene, tmp_path / "room")
+    assert segment([str(folder), "--out", str(tmp_path / "frames2d"), "--mode", "2d"], checkpoint) == 0
+    frames = json.loads((tmp_path / "frames2d" / "predictions.json").read_text())["frames"]
+    assert [f["image"] for f in frames] == ["10", "11", "12"]
+    assert sorted(p.name for p in (tmp_path / "frames2d" / "overlays").iterdir()) == ["10.png", "11.png", "12.png"]
 
 
 def test_bad_inputs_are_one_line_and_leave_nothing(tmp_path, checkpoint, scene, capsys, monkeypatch):
