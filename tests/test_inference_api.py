@@ -174,6 +174,15 @@ def test_segment_image_matches_the_model_and_resizes_back(segmenter):
     torch.testing.assert_close(result.scores, scores)
     small = with_options(segmenter, short_edge=32).segment_image(rgb)
     assert small.masks.shape[1:] == (50, 70) and small.semantic.shape == (50, 70)
+    # reference: segment the downscaled image natively, then upsample its masks
+    from odinseg.data.scene import resize_image
+
+    low = torch.from_numpy(resize_image(rgb.permute(1, 2, 0).numpy(), (32, 45), nearest=False)).permute(2, 0, 1)
+    native = segmenter.segment_image(low)
+    torch.testing.assert_close(small.scores, native.scores)
+    up = torch.nn.functional.interpolate(native.masks[:, None].float(), size=(50, 70), mode="bilinear",
+                                         align_corners=False)[:, 0] > 0.5
+    assert torch.equal(small.masks, up)
 
 
 def test_streaming_window_equals_batch(segmenter, scene4, result_last3):

@@ -182,7 +182,11 @@ class Segmenter:
 
     @torch.inference_mode()
     def segment_image(self, rgb) -> ImageInstances:
-        """2D instances of one image. rgb: [H,W,3] or [3,H,W] uint8 (numpy or torch)."""
+        """2D instances of one image. rgb: [H,W,3] or [3,H,W] uint8 (numpy or torch).
+
+        Instances and scores are computed at the model's input size; when the image was
+        downscaled (``short_edge``) the masks (bilinear) and the semantic map (nearest) are
+        resized back to the image, so memory stays O(K*H*W) bools, not O(Q*H*W) floats."""
         from odinseg.model.batch import ImageBatch
         from odinseg.model.postprocess import semantic_from_logits
 
@@ -199,16 +203,21 @@ class Segmenter:
         logits = out.mask_logits[-1, 0].float()[None]  # [1,Q,h,w] at stride 4 of the padded input
         padded = tuple(int(s) for s in out.padded_hw)
         logits = torch.nn.functional.interpolate(logits, size=padded, mode="bilinear", align_corners=False)
-        logits = logits[..., :model_hw[0], :model_hw[1]]
-        if model_hw != (height, width):
-            logits = torch.nn.functional.interpolate(logits, size=(height, width), mode="bilinear",
-                                                     align_corners=False)
-        logits = logits[0].cpu().flatten(1)  # [Q,H*W]
+        logits = logits[0, :, :model_hw[0], :model_hw[1]].cpu().flatten(1)  # [Q,h*w]
         masks, classes, scores = self._instances(class_logits, logits)
-        semantic = semantic_from_logits(class_logits, logits)
-        result = ImageInstances(masks=masks.reshape(-1, height, width), label_ids=self._label_ids(classes),
-                                scores=scores.float(), semantic=self._label_ids(semantic).reshape(height, width),
-                                classes=self.classes, rgb=image)
+        semantic = self._label_ids(semantic_from_logits(class_logits, logits)).reshape(model_hw)
+        masks = masks.reshape(-1, *model_hw)
+        if model_hw != (height, width):  # back to the input size, a few masks at a time
+            full = torch.empty(masks.shape[0], height, width, dtype=torch.bool)
+            for k in range(0, masks.shape[0], 4):
+                block = torch.nn.functional.interpolate(masks[k:k + 4, None].float(), size=(height, width),
+                                                        mode="bilinear", align_corners=False)
+                full[k:k + 4] = block[:, 0] > 0.5
+            masks = full
+            semantic = torch.from_numpy(resize_image(semantic.numpy().astype(np.int32), (height, width),
+                                                     nearest=True)).long()
+        result = ImageInstances(masks=masks, label_ids=self._label_ids(classes), scores=scores.float(),
+                                semantic=semantic, classes=self.classes, rgb=image)
         return result.filter(self.config.score_threshold) if self.config.score_threshold > 0 else result
 
     # ------------------------------------------------------------------ 3D
