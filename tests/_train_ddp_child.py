@@ -46,9 +46,17 @@ def main(data: str, out: str, per_rank_batch: int) -> None:
                              world_size=context.world_size)
     output = net(batch.inputs)
     criterion(output, batch.targets, batch.seeds).loss.backward()
+    # distributed validation: each rank evaluates every other scene, rank 0 merges
+    from odinseg.train.experiment import load_experiment
+    from odinseg.train.loop import validate
+
+    experiment = load_experiment(None, [f"data.root={data}"])
+    metrics = validate(model, list_scenes(data, "val"), classes, experiment, context.device, context=context)
     if context.is_main:
         grads = {name: p.grad for name, p in model.named_parameters() if p.grad is not None}
-        torch.save({"grads": grads, "seeds": batch.seeds}, out)
+        torch.save({"grads": grads, "seeds": batch.seeds, "metrics": metrics}, out)
+    else:
+        assert metrics == {}
     shutdown_distributed()
 
 

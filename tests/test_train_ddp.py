@@ -24,8 +24,8 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def test_ddp_gradients_equal_single_process(tmp_path):
-    data = write_dataset(tmp_path / "data", num_train=3, num_val=0, hw=(24, 32))
+def test_ddp_gradients_and_validation_equal_single_process(tmp_path):
+    data = write_dataset(tmp_path / "data", num_train=3, num_val=2, hw=(24, 32))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     single = subprocess.run([sys.executable, str(CHILD), str(data), str(tmp_path / "single.pt"), "2"],
                             capture_output=True, text=True, timeout=600, env=env)
@@ -40,5 +40,7 @@ def test_ddp_gradients_equal_single_process(tmp_path):
     assert a["grads"].keys() == b["grads"].keys() and len(a["grads"]) > 100
     worst = max(float((a["grads"][k] - b["grads"][k]).abs().max()) for k in a["grads"])
     largest = max(float(g.abs().max()) for g in a["grads"].values())
+    assert set(a["metrics"]) == {"val/mAP", "val/AP50", "val/AP25", "val/mIoU"}
+    assert repr(b["metrics"]) == repr(a["metrics"])  # validation split over the ranks and merged (NaN-safe)
     # float32 (the pixel decoder runs in float32): equal up to summation order, 1e-6 of the scale
     assert largest > 1e-3 and worst <= 1e-6 * largest, (worst, largest)

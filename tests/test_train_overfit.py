@@ -10,16 +10,17 @@ from odinseg.cli import main
 from odinseg.train.experiment import load_experiment
 from odinseg.train.loop import train
 
-STEPS = 200
+STEPS = 150
 OVERRIDES = [
-    # one small room, every view in every sample (the validation input is the training input)
-    "data.val_split=train", "data.num_frames=12", "data.max_stride=1", "data.camera_drop_prob=0",
+    # one small room: 4 of its 12 views per sample; validation on all 12 views, scored on the
+    # vertices they observe (the path leaves parts of the room unseen, e.g. ~40% of a door)
+    "data.val_split=train", "data.val_target_radius=0.03", "data.num_frames=4", "data.camera_drop_prob=0",
     "data.batch_size=1", "data.num_workers=1",
     "augment.crop_size=0", "augment.color_jitter_prob=0", "augment.augment_3d=false",
     # a smaller odin_tiny: 16 queries, 3 decoder layers, 1 deformable layer
     "model.decoder.num_queries=16", "model.decoder.layers=3", "model.pixel_decoder.num_layers=1",
     "optim.lr=3e-4", "optim.warmup_steps=20", "optim.warmup_factor=0.1",
-    f"train.max_steps={STEPS}", "train.val_every=50", "train.checkpoint_every=0", "train.log_every=10",
+    f"train.max_steps={STEPS}", "train.val_every=0", "train.checkpoint_every=0", "train.log_every=10",
     "train.tensorboard=false", "train.seed=0",
 ]
 

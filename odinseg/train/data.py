@@ -63,6 +63,7 @@ class DataConfig:
     batch_size_2d: int = 16
     val_max_frames: int | None = None  # frames per validation scene (evenly spaced; None: all)
     val_max_scenes: int | None = None
+    val_target_radius: float = 0.0  # > 0: score only vertices this close to what the views see
 
 
 @dataclass

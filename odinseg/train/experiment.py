@@ -37,7 +37,7 @@ class LoopConfig:
     amp: Literal["off", "bf16", "fp16"] = "bf16"  # CUDA only; CPU runs in fp32
     device: Literal["auto", "cpu", "cuda"] = "auto"
     seed: int = 0
-    deterministic: bool = True  # deterministic algorithms (CPU: bit-exact resume)
+    deterministic: bool = True  # CPU: deterministic algorithms (bit-exact resume); CUDA: cuDNN
     num_threads: int = 0  # torch intra-op threads (0: torch's default)
     log_every: int = 10
     checkpoint_every: int = 500

@@ -16,6 +16,7 @@ the exact same computation (bit-identical weights on CPU).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -34,6 +35,7 @@ from odinseg.config import config_to_dict, save_config
 from odinseg.data.classes import ClassList
 from odinseg.errors import InputError
 from odinseg.train import checkpoint as ckpt
+from odinseg.train.augment import restrict_targets
 from odinseg.train.criterion import SetCriterion
 from odinseg.train.data import (
     ImageDataset,
@@ -55,7 +57,7 @@ from odinseg.train.distributed import (
     wrap_model,
 )
 from odinseg.train.experiment import ExperimentConfig, build_model_config, resolved
-from odinseg.train.optim import build_optimizer, set_learning_rate
+from odinseg.train.optim import build_optimizer, lr_factor, set_learning_rate
 
 log = logging.getLogger("odinseg.train")
 
@@ -230,20 +232,29 @@ def initialise_from(model: torch.nn.Module, path: str | Path) -> int:
 
 @torch.no_grad()
 def validate(model: torch.nn.Module, folders: list[Path], classes: ClassList, config: ExperimentConfig,
-             device: torch.device, autocast: Callable[[], Any] = nullcontext) -> dict[str, float]:
-    """3D instance and semantic metrics on validation scenes (all mesh vertices, no augmentation)."""
+             device: torch.device, autocast: Callable[[], Any] = nullcontext,
+             context: DistributedContext | None = None) -> dict[str, float]:
+    """3D instance AP and semantic mIoU on validation scenes (no augmentation; every mesh
+    vertex, or with ``data.val_target_radius`` those the views see).
+
+    With several processes each evaluates every G-th scene and rank 0 merges the per-scene
+    statistics (the other ranks return {}).
+    """
     from odinseg.data.scannet import read_scannet_scene
-    from odinseg.evaluation import evaluate_instances, evaluate_semantic, get_benchmark
+    from odinseg.evaluation import InstanceEvaluator, SemanticEvaluator, get_benchmark
+    from odinseg.evaluation.instance import scene_statistics
     from odinseg.model.batch import SceneBatch
     from odinseg.model.postprocess import instances_from_logits, semantic_from_logits
 
+    context = context or DistributedContext()
     benchmark = get_benchmark("scannet200" if classes.name == "scannet200" else "scannet")
     ignore = [i for i, label in enumerate(classes.ids) if label not in classes.instance_ids]
     label_ids = torch.tensor(classes.ids, dtype=torch.int64)
-    preds, gts, sem_preds, sem_gts = {}, {}, {}, {}
+    instance_stats = []
+    semantic = SemanticEvaluator(benchmark)
     was_training = model.training
     model.eval()
-    for folder in folders:
+    for folder in folders[context.rank::context.world_size]:
         scene = read_scannet_scene(folder, frame_stride=config.data.frame_stride,
                                    image_size=config.data.image_size, inpaint_depth=config.data.inpaint_depth,
                                    label_column=config.data.label_column)
@@ -252,9 +263,9 @@ def validate(model: torch.nn.Module, folders: list[Path], classes: ClassList, co
             scene = scene.select_views(torch.from_numpy(keep))
         if scene.points is None or scene.instance_points is None or scene.semantic_points is None:
             raise InputError(f"validation scene {folder}: needs a labelled mesh (ply, segments, aggregation)")
+        if config.data.val_target_radius > 0:  # partial scans: score what the views observe
+            scene = restrict_targets(scene, config.data.val_target_radius, config.augment.target_stride)
         if not config.data.use_segments:
-            import dataclasses
-
             scene = dataclasses.replace(scene, segments=None)
         with autocast():
             output = model(SceneBatch.from_scenes([scene]).to(device))
@@ -262,18 +273,32 @@ def validate(model: torch.nn.Module, folders: list[Path], classes: ClassList, co
         mask_logits = output.mask_logits[0][-1].float()
         point_to_token = output.point_to_token[0]
         masks, model_classes, scores = instances_from_logits(class_logits, mask_logits, ignore_classes=ignore)
-        vertex_masks = masks[:, point_to_token].cpu().numpy()
-        ids = label_ids[model_classes.cpu()].tolist()
-        preds[scene.scene_id] = [(vertex_masks[k], ids[k], float(scores[k])) for k in range(len(ids))]
-        semantic = semantic_from_logits(class_logits, mask_logits)[point_to_token].cpu()
-        sem_preds[scene.scene_id] = label_ids[semantic].numpy()
         instance = scene.instance_points.numpy()
         semantic_gt = scene.semantic_points.numpy()
-        gts[scene.scene_id] = np.where(instance > 0, semantic_gt * 1000 + instance, 0)
-        sem_gts[scene.scene_id] = semantic_gt
+        gt = np.where(instance > 0, semantic_gt * 1000 + instance, 0)
+        stats = scene_statistics(gt, masks[:, point_to_token].cpu().numpy(),
+                                 label_ids[model_classes.cpu()].numpy(), scores.cpu().numpy(), benchmark,
+                                 scene_id=scene.scene_id)
+        instance_stats.append((scene.scene_id, stats))
+        predicted = semantic_from_logits(class_logits, mask_logits)[point_to_token].cpu()
+        semantic.add(scene.scene_id, semantic_gt, label_ids[predicted].numpy())
     model.train(was_training)
-    instance_result = evaluate_instances(preds, gts, benchmark)
-    semantic_result = evaluate_semantic(sem_preds, sem_gts, benchmark)
+
+    parts = [(instance_stats, semantic.confusion)]
+    if context.distributed:
+        import torch.distributed as dist
+
+        parts = [None] * context.world_size if context.is_main else None
+        dist.gather_object((instance_stats, semantic.confusion), parts, dst=0)
+        if not context.is_main:
+            return {}
+    evaluator = InstanceEvaluator(benchmark)
+    merged = sorted((item for part_stats, _ in parts for item in part_stats), key=lambda item: item[0])
+    for scene_id, stats in merged:  # scene order fixed, whatever the number of processes
+        evaluator.add_statistics(scene_id, stats)
+    semantic.confusion = sum(confusion for _, confusion in parts)
+    instance_result = evaluator.result()
+    semantic_result = semantic.result()
 
     def number(value: Any) -> float:
         return float("nan") if value is None else float(value)
@@ -311,11 +336,13 @@ def _autocast_factory(amp: str, device: torch.device) -> Callable[[], Any]:
 def _configure_torch(config: ExperimentConfig, context: DistributedContext) -> None:
     if config.train.num_threads > 0:
         torch.set_num_threads(config.train.num_threads)
-    if config.train.deterministic:
+    if not config.train.deterministic:
+        return
+    if context.device.type == "cpu":
         torch.use_deterministic_algorithms(True, warn_only=True)
-        if context.device.type == "cuda":
-            torch.backends.cudnn.benchmark = False
-            torch.backends.cudnn.deterministic = True
+    else:  # CUDA scatter/index_add kernels have no deterministic variant; keep cuDNN reproducible
+        torch.backends.cudnn.benchmark = False
+        torch.backends.cudnn.deterministic = True
 
 
 def train(config: ExperimentConfig, run_dir: str | Path, *, resume: bool = False,
@@ -414,7 +441,9 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
         path = None
         if context.is_main:
             tensors, state = rng_state()
+            # the schedule is a pure function of the step (odinseg.train.optim.lr_factor)
             state_json = {"step": at_step, "consumed": consumed, "world_size": context.world_size,
+                          "scheduler": {"step": at_step, "lr_factor": lr_factor(at_step, cfg.optim)},
                           "scaler": scaler.state_dict() if scaler.is_enabled() else None,
                           "rng": state, "config": config_to_dict(cfg)}
             path = ckpt.save_checkpoint(run_dir, at_step, model_state=model.state_dict(),
@@ -425,14 +454,12 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
         return path
 
     def run_validation(at_step: int) -> dict[str, float]:
-        results: dict[str, float] = {}
-        if context.is_main and val_folders:
-            started = time.perf_counter()
-            results = validate(model, val_folders, classes, cfg, device, autocast)
+        started = time.perf_counter()
+        results = validate(model, val_folders, classes, cfg, device, autocast, context)
+        if context.is_main:
             metrics.write({"step": at_step, **results, "val_seconds": time.perf_counter() - started})
             log.info("step %d validation: %s", at_step,
                      ", ".join(f"{k.removeprefix('val/')} {v:.3f}" for k, v in results.items()))
-        barrier()
         return results
 
     from tqdm import tqdm
@@ -512,8 +539,6 @@ def checkpoint_step(path: Path) -> int:
 
 
 def dataclass_like(value: Any) -> bool:
-    import dataclasses
-
     return dataclasses.is_dataclass(value) and not isinstance(value, type)
 
 
