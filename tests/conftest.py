@@ -2,8 +2,9 @@ import os
 
 import pytest
 
-# Two cores: one torch thread per test process avoids oversubscription.
-os.environ.setdefault("OMP_NUM_THREADS", "2")
+# Test tensors are tiny: one intra-op thread is faster than two and immune to OpenMP
+# spin-waiting when the two cores are busy with other processes.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -13,5 +14,5 @@ def _torch_threads():
     except ImportError:
         yield
         return
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)
     yield
