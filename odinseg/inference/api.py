@@ -367,6 +367,9 @@ def build_model(folder_or_preset: str | Path | None = None):
         return ODIN(getattr(presets, resolved)(num_classes=len(classes))), classes, None
     folder = resolved
     config = load_config(folder / "config.yaml", ODINConfig)
+    # The checkpoint holds every weight: skip the backbone's pre-trained initialisation (its
+    # file, e.g. the optional ImageNet MobileNetV2 package, need not exist where we infer).
+    config.backbone.weights = ""
     classes = _read_classes(folder / "classes.json")
     state = _read_weights(folder / "model.safetensors")
     model = ODIN(config)
