@@ -19,7 +19,7 @@ cross-attention).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import nn
@@ -318,10 +318,23 @@ class MaskDecoder(nn.Module):
         normed = self.decoder_norm(output)
         return self.class_head(normed, text), self.mask_embed(normed)
 
-    def _check_text(self, text: TextTokens | None) -> None:
-        if text is not None and self.transformer_text_cross_attention_layers is None:
+    def _check_text(self, text: TextTokens | None, batch: int) -> TextTokens | None:
+        """text with its batch matching the queries' (one prompt [1,S,d] is shared by all)."""
+        if text is None:
+            return None
+        if self.transformer_text_cross_attention_layers is None:
             raise InputError("text: this decoder has no text cross-attention "
                              "(set decoder.text_cross_attention=true)")
+        rows = text.feats.shape[0]
+        if rows == batch:
+            return text
+        if rows != 1:
+            raise InputError(f"text: expected 1 or {batch} prompt rows, got feats {tuple(text.feats.shape)}")
+
+        def expand(x: torch.Tensor | None) -> torch.Tensor | None:
+            return None if x is None else x.expand(batch, *x.shape[1:])
+
+        return replace(text, feats=expand(text.feats), padding=expand(text.padding), pos=expand(text.pos))
 
     def _layer(
         self,
@@ -358,7 +371,7 @@ class MaskDecoder(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """multi_scale: [B,C,h_l,w_l] for strides 32, 16, 8; mask_features: [B,mask_dim,h4,w4].
         Returns class logits [L+1,B,Q,C+1] and mask logits [L+1,B,Q,h4,w4]."""
-        self._check_text(text)
+        text = self._check_text(text, mask_features.shape[0])
         memories = self.memories_2d(multi_scale)
         sizes = [x.shape[-2:] for x in multi_scale]
         output, query_pos = self._initial_queries(mask_features.shape[0])
@@ -401,8 +414,8 @@ class MaskDecoder(nn.Module):
     ) -> tuple[torch.Tensor, list[torch.Tensor]]:
         """levels: strides 32, 16, 8 (voxel tokens); targets: the mask tokens per scene.
         Returns class logits [L+1,B,Q,C+1] and a per-scene list of mask logits [L+1,Q,T_b]."""
-        self._check_text(text)
         batch = targets.voxel_offsets.numel() - 1
+        text = self._check_text(text, batch)
         memories = self.memories_3d(levels)
         k = self.config.interpolation_k
         # Target voxels each level voxel reads its attention-mask logit from (fixed per forward).

@@ -44,6 +44,7 @@ from odinseg.model.mask_decoder import (
     MaskTargets3D,
     TextTokens,
 )
+from odinseg.model.open_vocab import ClassHeadConfig, build_class_head
 from odinseg.model.pixel_decoder import PixelDecoder, PixelDecoderConfig
 from odinseg.model.target import (
     TargetConfig,
@@ -67,6 +68,7 @@ class ODINConfig:
         deformable encoder (the paper's ablation); the 3D layers stay trainable.
     size_divisibility: images are padded (bottom/right) to a multiple of this.
     pixel_mean / pixel_std: ImageNet statistics in 0-255 RGB, applied inside the model.
+    class_head: "linear" (closed vocabulary) or "text" (open vocabulary, odinseg.model.open_vocab).
     """
 
     num_classes: int = 20
@@ -79,6 +81,7 @@ class ODINConfig:
     size_divisibility: int = 32
     pixel_mean: tuple[float, float, float] = (123.675, 116.28, 103.53)
     pixel_std: tuple[float, float, float] = (58.395, 57.12, 57.375)
+    class_head: ClassHeadConfig = field(default_factory=ClassHeadConfig)
 
 
 @dataclass
@@ -165,6 +168,10 @@ class ODIN(nn.Module):
             CrossViewAttention(dim, fusion.decoder_layers, heads=fusion.heads, ffn_dim=fusion.ffn_dim, k=fusion.k)
             for _ in DECODER_STRIDES
         ) if fusion.mode != "none" and fusion.decoder_layers > 0 else None
+        if class_head is None:
+            class_head = build_class_head(config.class_head, dim=config.decoder.dim,
+                                          num_classes=config.num_classes,
+                                          text_cross_attention=config.decoder.text_cross_attention)
         self.mask_decoder = MaskDecoder(config.decoder, in_channels=dim, num_classes=config.num_classes,
                                         class_head=class_head)
         self.register_buffer("pixel_mean", torch.tensor(config.pixel_mean).view(1, 3, 1, 1), persistent=False)

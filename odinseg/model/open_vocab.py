@@ -1,0 +1,120 @@
+"""The open-vocabulary class head (DESIGN.md 1.7) and the class-head choice of ODINConfig.
+
+``ClassHeadConfig.kind``: "linear" (closed vocabulary, Linear(d, C+1)) or "text": the class
+names are encoded as a prompt by a frozen text encoder (:mod:`odinseg.model.text`), the
+queries cross-attend to those tokens in every decoder layer (the decoder's text slot,
+``decoder.text_cross_attention``), and
+
+    logit[q, c] = mean over the tokens t of class c of cos(Linear(query_q), token_t) / 0.07,
+
+the last class ``__background__`` giving the no-object column, so post-processing and losses
+are those of the closed head. The label set is an input: the same weights score any list of
+names (``encode_classes(model, names)`` -> ``model(batch, text=...)``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from odinseg.errors import InputError
+from odinseg.model.mask_decoder import ClassHead, TextTokens
+from odinseg.model.text import TextEncoder, TextEncoderConfig
+
+CLASS_HEADS = ("linear", "text")
+
+
+@dataclass
+class ClassHeadConfig:
+    """kind: "linear" | "text"; temperature: the cosine logits are divided by it (0.07);
+    text_encoder: where the frozen encoder comes from (kind "text" only)."""
+
+    kind: str = "linear"
+    temperature: float = 0.07
+    text_encoder: TextEncoderConfig = field(default_factory=TextEncoderConfig)
+
+
+def text_class_logits(queries: torch.Tensor, tokens: torch.Tensor, token_class: torch.Tensor,
+                      num_classes: int, temperature: float) -> torch.Tensor:
+    """Mean per class of the token cosine similarities, over the temperature.
+
+    queries: [B,Q,d] (already projected); tokens: [B or 1,S,d]; token_class: [B or 1,S] int64
+    (-1 = no class); num_classes: C+1. Returns [B,Q,C+1].
+    """
+    cos = F.normalize(queries, dim=-1) @ F.normalize(tokens, dim=-1).transpose(1, 2)  # [B,Q,S]
+    member = (token_class[..., None] == torch.arange(num_classes, device=token_class.device))  # [B,S,C+1]
+    member = member.to(cos.dtype)
+    mean = member / member.sum(1, keepdim=True).clamp(min=1)  # averaging weights per class
+    return cos @ mean / temperature
+
+
+class TextClassHead(ClassHead):
+    """Open vocabulary: ``forward(queries [B,Q,d], text: PromptTokens) -> [B,Q,C'+1]`` where
+    C' is the number of names in the prompt. ``encode(names)`` builds that prompt."""
+
+    def __init__(self, dim: int, num_classes: int, config: ClassHeadConfig) -> None:
+        super().__init__()
+        if config.temperature <= 0:
+            raise InputError(f"class_head.temperature: expected > 0, got {config.temperature}")
+        self.num_classes = num_classes  # of the training label set; any prompt may be scored
+        self.temperature = config.temperature
+        self.text_encoder = TextEncoder(config.text_encoder, dim=dim)
+        self.query_proj = nn.Linear(dim, dim)
+
+    def encode(self, class_names: Sequence[str]) -> TextTokens:
+        """PromptTokens of ``class_names`` (B = 1; the decoder broadcasts it over the batch)."""
+        return self.text_encoder(class_names)
+
+    def forward(self, queries: torch.Tensor, text: TextTokens | None = None) -> torch.Tensor:
+        token_class = getattr(text, "token_class", None)
+        if token_class is None:
+            raise InputError("text: the open-vocabulary class head needs the encoded class names "
+                             "(text=odinseg.model.open_vocab.encode_classes(model, names))")
+        return text_class_logits(self.query_proj(queries), text.feats, token_class,
+                                 text.num_classes, self.temperature)
+
+
+def build_class_head(config: ClassHeadConfig, *, dim: int, num_classes: int,
+                     text_cross_attention: bool) -> ClassHead | None:
+    """The head ``config`` asks for; None for "linear" (the decoder's own Linear head)."""
+    if config.kind not in CLASS_HEADS:
+        raise InputError(f"class_head.kind: expected one of {CLASS_HEADS}, got {config.kind!r}")
+    if config.kind == "linear":
+        return None
+    if not text_cross_attention:
+        raise InputError("class_head.kind='text': needs decoder.text_cross_attention=true "
+                         "(queries attend to the class names)")
+    return TextClassHead(dim, num_classes, config)
+
+
+def encode_classes(model: nn.Module, class_names: Sequence[str]) -> TextTokens:
+    """The ``text=`` argument of ``ODIN.forward`` for ``class_names`` (a text-head model)."""
+    head = model.mask_decoder.class_head
+    if not isinstance(head, TextClassHead):
+        raise InputError(f"model: has a {type(head).__name__}, not the open-vocabulary head "
+                         "(class_head.kind='text')")
+    return head.encode(class_names)
+
+
+def open_vocab_config(config, *, encoder_path: str = "", max_tokens: int = 256):  # noqa: ANN001, ANN201
+    """A copy of an ODINConfig with the text class head and the decoder's text cross-attention."""
+    from dataclasses import replace
+
+    return replace(config, decoder=replace(config.decoder, text_cross_attention=True),
+                   class_head=ClassHeadConfig(kind="text", text_encoder=TextEncoderConfig(
+                       path=encoder_path, max_tokens=max_tokens)))
+
+
+__all__ = [
+    "CLASS_HEADS",
+    "ClassHeadConfig",
+    "TextClassHead",
+    "build_class_head",
+    "encode_classes",
+    "open_vocab_config",
+    "text_class_logits",
+]
