@@ -73,7 +73,7 @@ def model() -> ODIN:
 
 def reference_logits(queries: torch.Tensor, head: TextClassHead, tokens) -> torch.Tensor:
     """float64 loops over the definition: mean over class tokens of cos(Linear(q), t) / T."""
-    q = (queries.double() @ head.query_proj.weight.double().T + head.query_proj.bias.double())  # [B,Q,d]
+    q = (queries.double() @ head.class_embed.weight.double().T + head.class_embed.bias.double())  # [B,Q,d]
     feats, token_class = tokens.feats[0].double(), tokens.token_class[0]
     out = torch.zeros(*q.shape[:2], tokens.num_classes, dtype=torch.float64)
     for c in range(tokens.num_classes):
@@ -232,7 +232,7 @@ def test_encoder_frozen_projection_trains(model):
     text_encoder = head.text_encoder
     assert text_encoder.proj.weight.grad is not None and text_encoder.proj.weight.grad.abs().sum() > 0
     assert text_encoder.pos_embed.weight.grad.abs().sum() > 0  # through the text cross-attention
-    assert head.query_proj.weight.grad.abs().sum() > 0
+    assert head.class_embed.weight.grad.abs().sum() > 0
     assert all(p.grad is None for p in encoder.parameters())
     model.zero_grad()
 
@@ -250,3 +250,15 @@ def test_odin_3d_forward_with_text_head(model):
     assert torch.isfinite(out3d.class_logits).all() and torch.isfinite(out2d.class_logits).all()
     # |cos| <= 1: every logit within 1 / temperature
     assert out3d.class_logits.abs().max() <= 1 / 0.07 + 1e-4
+
+
+@needs_encoder
+def test_state_dict_roundtrip_reloads_encoder_from_path(model):
+    torch.manual_seed(1)
+    other = ODIN(open_vocab_config(tiny_config(), max_tokens=64)).eval()
+    other.load_state_dict(model.state_dict())  # strict: the frozen encoder is not in it
+    images = ImageBatch(rgb=scene_batch(1).rgb)
+    with torch.no_grad():
+        expected = model(images, text=encode_classes(model, NAMES_B)).class_logits
+        got = other(images, text=encode_classes(other, NAMES_B)).class_logits
+    torch.testing.assert_close(got, expected, rtol=0, atol=0)

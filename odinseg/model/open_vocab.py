@@ -63,7 +63,7 @@ class TextClassHead(ClassHead):
         self.num_classes = num_classes  # of the training label set; any prompt may be scored
         self.temperature = config.temperature
         self.text_encoder = TextEncoder(config.text_encoder, dim=dim)
-        self.query_proj = nn.Linear(dim, dim)
+        self.class_embed = nn.Linear(dim, dim)
 
     def encode(self, class_names: Sequence[str]) -> TextTokens:
         """PromptTokens of ``class_names`` (B = 1; the decoder broadcasts it over the batch)."""
@@ -74,7 +74,7 @@ class TextClassHead(ClassHead):
         if token_class is None:
             raise InputError("text: the open-vocabulary class head needs the encoded class names "
                              "(text=odinseg.model.open_vocab.encode_classes(model, names))")
-        return text_class_logits(self.query_proj(queries), text.feats, token_class,
+        return text_class_logits(self.class_embed(queries), text.feats, token_class,
                                  text.num_classes, self.temperature)
 
 
