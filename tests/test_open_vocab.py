@@ -137,10 +137,16 @@ def test_class_head_config_exchange():
         build_class_head(ClassHeadConfig(kind="text"), dim=8, num_classes=3, text_cross_attention=False)
     config = open_vocab_config(tiny_config(), encoder_path="/some/folder", max_tokens=128)
     data = config_to_dict(config)
-    assert data["class_head"] == {"kind": "text", "temperature": 0.07,
+    assert data["class_head"] == {"kind": "text", "temperature": 0.07, "class_names": [],
                                   "text_encoder": {"path": "/some/folder", "max_tokens": 128}}
     assert config_from_dict(ODINConfig, data) == config
     assert config_from_dict(ODINConfig, {"num_classes": 3}).class_head.kind == "linear"
+    with pytest.raises(InputError, match="num_classes=3 names"):
+        build_class_head(ClassHeadConfig(kind="text", class_names=("chair",)), dim=8, num_classes=3,
+                         text_cross_attention=True)
+    with pytest.raises(InputError, match="duplicate"):  # before any encoder is loaded
+        build_class_head(ClassHeadConfig(kind="text", class_names=("chair", "Chair", "x")), dim=8,
+                         num_classes=3, text_cross_attention=True)
 
 
 def test_closed_vocabulary_default_unchanged():
@@ -262,3 +268,16 @@ def test_state_dict_roundtrip_reloads_encoder_from_path(model):
         expected = model(images, text=encode_classes(model, NAMES_B)).class_logits
         got = other(images, text=encode_classes(other, NAMES_B)).class_logits
     torch.testing.assert_close(got, expected, rtol=0, atol=0)
+
+
+@needs_encoder
+def test_default_label_set_from_config(model):
+    torch.manual_seed(2)
+    named = ODIN(open_vocab_config(tiny_config(), max_tokens=64, class_names=NAMES_A)).eval()
+    images = ImageBatch(rgb=scene_batch(1).rgb)
+    with torch.no_grad():
+        default = named(images).class_logits
+        explicit = named(images, text=encode_classes(named, NAMES_A)).class_logits
+        other = named(images, text=encode_classes(named, NAMES_B)).class_logits
+    assert default.shape[-1] == len(NAMES_A) + 1 and other.shape[-1] == len(NAMES_B) + 1
+    torch.testing.assert_close(default, explicit, rtol=0, atol=0)

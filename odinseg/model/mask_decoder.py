@@ -168,6 +168,11 @@ class ClassHead(nn.Module):
     def forward(self, queries: torch.Tensor, text: TextTokens | None = None) -> torch.Tensor:
         raise NotImplementedError(f"{type(self).__name__} must implement forward")
 
+    def default_text(self) -> TextTokens | None:
+        """The text the decoder uses when a forward gets none (an open-vocabulary head's
+        default label set); None for closed-vocabulary heads."""
+        return None
+
 
 class LinearClassHead(ClassHead):
     """Closed vocabulary: Linear(d, C+1)."""
@@ -319,7 +324,10 @@ class MaskDecoder(nn.Module):
         return self.class_head(normed, text), self.mask_embed(normed)
 
     def _check_text(self, text: TextTokens | None, batch: int) -> TextTokens | None:
-        """text with its batch matching the queries' (one prompt [1,S,d] is shared by all)."""
+        """text (or the class head's default) with its batch matching the queries' (one
+        prompt [1,S,d] is shared by all)."""
+        if text is None:
+            text = self.class_head.default_text()
         if text is None:
             return None
         if self.transformer_text_cross_attention_layers is None:

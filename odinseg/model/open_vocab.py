@@ -23,7 +23,7 @@ from torch.nn import functional as F
 
 from odinseg.errors import InputError
 from odinseg.model.mask_decoder import ClassHead, TextTokens
-from odinseg.model.text import TextEncoder, TextEncoderConfig
+from odinseg.model.text import TextEncoder, TextEncoderConfig, build_prompt
 
 CLASS_HEADS = ("linear", "text")
 
@@ -31,11 +31,14 @@ CLASS_HEADS = ("linear", "text")
 @dataclass
 class ClassHeadConfig:
     """kind: "linear" | "text"; temperature: the cosine logits are divided by it (0.07);
-    text_encoder: where the frozen encoder comes from (kind "text" only)."""
+    text_encoder: where the frozen encoder comes from; class_names: the default label set
+    (num_classes names) scored when a forward gets no ``text`` (empty: ``text`` is required).
+    The last three apply to kind "text" only."""
 
     kind: str = "linear"
     temperature: float = 0.07
     text_encoder: TextEncoderConfig = field(default_factory=TextEncoderConfig)
+    class_names: tuple[str, ...] = ()
 
 
 def text_class_logits(queries: torch.Tensor, tokens: torch.Tensor, token_class: torch.Tensor,
@@ -62,8 +65,18 @@ class TextClassHead(ClassHead):
             raise InputError(f"class_head.temperature: expected > 0, got {config.temperature}")
         self.num_classes = num_classes  # of the training label set; any prompt may be scored
         self.temperature = config.temperature
+        if config.class_names and len(config.class_names) != num_classes:
+            raise InputError(f"class_head.class_names: expected num_classes={num_classes} names, "
+                             f"got {len(config.class_names)}")
+        if config.class_names:
+            build_prompt(config.class_names)  # bad names fail here, not at the first forward
+        self.class_names = tuple(config.class_names)
         self.text_encoder = TextEncoder(config.text_encoder, dim=dim)
-        self.class_embed = nn.Linear(dim, dim)
+        self.class_embed = nn.Linear(dim, dim)  # ODIN's name: Linear(d, d) on the normed queries
+
+    def default_text(self) -> TextTokens | None:
+        """The prompt of ``class_names`` (projected anew each call: the projection trains)."""
+        return self.encode(self.class_names) if self.class_names else None
 
     def encode(self, class_names: Sequence[str]) -> TextTokens:
         """PromptTokens of ``class_names`` (B = 1; the decoder broadcasts it over the batch)."""
@@ -73,7 +86,8 @@ class TextClassHead(ClassHead):
         token_class = getattr(text, "token_class", None)
         if token_class is None:
             raise InputError("text: the open-vocabulary class head needs the encoded class names "
-                             "(text=odinseg.model.open_vocab.encode_classes(model, names))")
+                             "(text=odinseg.model.open_vocab.encode_classes(model, names), or set "
+                             "class_head.class_names)")
         return text_class_logits(self.class_embed(queries), text.feats, token_class,
                                  text.num_classes, self.temperature)
 
@@ -100,13 +114,16 @@ def encode_classes(model: nn.Module, class_names: Sequence[str]) -> TextTokens:
     return head.encode(class_names)
 
 
-def open_vocab_config(config, *, encoder_path: str = "", max_tokens: int = 256):  # noqa: ANN001, ANN201
-    """A copy of an ODINConfig with the text class head and the decoder's text cross-attention."""
+def open_vocab_config(config, *, encoder_path: str = "", max_tokens: int = 256,  # noqa: ANN001, ANN201
+                      class_names: Sequence[str] = ()):
+    """A copy of an ODINConfig with the text class head and the decoder's text cross-attention
+    (``class_names``: the default label set, ``config.num_classes`` names)."""
     from dataclasses import replace
 
     return replace(config, decoder=replace(config.decoder, text_cross_attention=True),
-                   class_head=ClassHeadConfig(kind="text", text_encoder=TextEncoderConfig(
-                       path=encoder_path, max_tokens=max_tokens)))
+                   class_head=ClassHeadConfig(kind="text", class_names=tuple(class_names),
+                                              text_encoder=TextEncoderConfig(path=encoder_path,
+                                                                             max_tokens=max_tokens)))
 
 
 __all__ = [
