@@ -289,3 +289,26 @@ def test_default_label_set_from_config(model):
         other = named(images, text=encode_classes(named, NAMES_B)).class_logits
     assert default.shape[-1] == len(NAMES_A) + 1 and other.shape[-1] == len(NAMES_B) + 1
     torch.testing.assert_close(default, explicit, rtol=0, atol=0)
+
+
+@needs_encoder
+def test_training_criterion_unchanged_on_text_logits(model):
+    from odinseg.train.criterion import LossConfig, SetCriterion, Targets
+
+    masks = torch.zeros(2, H, W, dtype=torch.bool)
+    masks[0, 2:10, 3:20], masks[1, 15:30, 25:45] = True, True
+    target = Targets(classes=torch.tensor([0, 3]), masks=masks)  # model class indices of NAMES_B
+    criterion = SetCriterion(LossConfig(num_points=64), num_classes=len(NAMES_B))
+    model.train()
+    try:
+        model.zero_grad()
+        out = model(ImageBatch(rgb=scene_batch(1).rgb), text=encode_classes(model, NAMES_B))
+        loss = criterion(out, [target], [0]).loss
+        loss.backward()
+    finally:
+        model.eval()
+    assert torch.isfinite(loss)
+    assert model.mask_decoder.class_head.text_encoder.proj.weight.grad.abs().sum() > 0
+    with pytest.raises(InputError, match="expected 6 classes"):  # a prompt of another size
+        criterion(model(ImageBatch(rgb=scene_batch(1).rgb), text=encode_classes(model, NAMES_A)), [target], [0])
+    model.zero_grad()
