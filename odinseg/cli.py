@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "segment": "odinseg.inference.cli",
     "demo": "odinseg.inference.demo",
     "convert-weights": "odinseg.model.convert_cli",
+    "coco-export": "odinseg.data.coco_cli",
 }
 
 

@@ -99,3 +99,22 @@ def test_bad_inputs(tmp_path):
     (tmp_path / "set" / "images" / "scene0000_00_000020.png").unlink()
     with pytest.raises(InputError, match="cannot read"):
         CocoInstances(path)[1]
+
+
+def test_cli_exports_scannet_layout(tmp_path, capsys):
+    from odinseg.cli import main
+    from odinseg.data.scannet import write_label_tsv, write_scannet_scene
+
+    scene = labelled_scene()
+    root = tmp_path / "scans"
+    write_scannet_scene(scene, root / "scene0000_00")
+    write_label_tsv(root / "scannetv2-labels.combined.tsv", scannet20())
+    (root / "splits").mkdir()
+    (root / "splits" / "val.txt").write_text("scene0000_00\n")
+    assert main(["coco-export", str(root), str(tmp_path / "coco"), "--split", "val", "--frame-stride", "1"]) == 0
+    dataset = CocoInstances(tmp_path / "coco" / "instances.json")
+    assert len(dataset) == 2
+    _, masks, categories, _ = dataset[0]
+    assert categories.tolist() == [CHAIR, TABLE] and torch.equal(masks[1], scene.instance[0] == 4)
+    assert main(["coco-export", str(root), str(tmp_path / "x"), "--split", "test"]) == 2
+    assert "splits/test.txt" in capsys.readouterr().err
