@@ -312,3 +312,15 @@ def test_training_criterion_unchanged_on_text_logits(model):
     with pytest.raises(InputError, match="expected 6 classes"):  # a prompt of another size
         criterion(model(ImageBatch(rgb=scene_batch(1).rgb), text=encode_classes(model, NAMES_A)), [target], [0])
     model.zero_grad()
+
+
+@needs_encoder
+def test_to_moves_the_unregistered_encoder():
+    torch.manual_seed(3)
+    encoder = TextEncoder(TextEncoderConfig(max_tokens=32), dim=8)
+    first = encoder(NAMES_A)
+    encoder.to(torch.float64)  # the same path as .to(device) / .half()
+    assert all(p.dtype == torch.float64 for p in encoder.encoder.parameters())
+    again = encoder(NAMES_A)
+    assert again.feats.dtype == torch.float64
+    torch.testing.assert_close(again.feats.float(), first.feats, rtol=1e-4, atol=1e-4)
