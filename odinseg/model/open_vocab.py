@@ -15,7 +15,8 @@ names (``encode_classes(model, names)`` -> ``model(batch, text=...)``).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
@@ -24,6 +25,9 @@ from torch.nn import functional as F
 from odinseg.errors import InputError
 from odinseg.model.mask_decoder import ClassHead, TextTokens
 from odinseg.model.text import TextEncoder, TextEncoderConfig, build_prompt
+
+if TYPE_CHECKING:  # odin.py imports this module
+    from odinseg.model.odin import ODINConfig
 
 CLASS_HEADS = ("linear", "text")
 
@@ -106,20 +110,19 @@ def build_class_head(config: ClassHeadConfig, *, dim: int, num_classes: int,
 
 
 def encode_classes(model: nn.Module, class_names: Sequence[str]) -> TextTokens:
-    """The ``text=`` argument of ``ODIN.forward`` for ``class_names`` (a text-head model)."""
-    head = model.mask_decoder.class_head
+    """The ``text=`` argument of ``ODIN.forward`` for ``class_names`` (a text-head model, or
+    one wrapped in DistributedDataParallel)."""
+    head = getattr(model, "module", model).mask_decoder.class_head
     if not isinstance(head, TextClassHead):
         raise InputError(f"model: has a {type(head).__name__}, not the open-vocabulary head "
                          "(class_head.kind='text')")
     return head.encode(class_names)
 
 
-def open_vocab_config(config, *, encoder_path: str = "", max_tokens: int = 256,  # noqa: ANN001, ANN201
-                      class_names: Sequence[str] = ()):
+def open_vocab_config(config: ODINConfig, *, encoder_path: str = "", max_tokens: int = 256,
+                      class_names: Sequence[str] = ()) -> ODINConfig:
     """A copy of an ODINConfig with the text class head and the decoder's text cross-attention
     (``class_names``: the default label set, ``config.num_classes`` names)."""
-    from dataclasses import replace
-
     return replace(config, decoder=replace(config.decoder, text_cross_attention=True),
                    class_head=ClassHeadConfig(kind="text", class_names=tuple(class_names),
                                               text_encoder=TextEncoderConfig(path=encoder_path,

@@ -176,7 +176,7 @@ class TextEncoder(nn.Module):
         self.pos_embed = nn.Embedding(config.max_tokens, dim)
         self._cache: dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
 
-    def _apply(self, fn, recurse: bool = True):  # noqa: ANN001 - nn.Module's signature
+    def _apply(self, fn, recurse: bool = True):  # nn.Module's signature; also moves the encoder
         self.encoder._apply(fn)
         self._cache.clear()
         return super()._apply(fn, recurse)
