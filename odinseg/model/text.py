@@ -130,7 +130,7 @@ def default_encoder_path() -> Path:
 
 def load_local_encoder(path: str | os.PathLike) -> tuple[object, nn.Module]:
     """(tokenizer, model) of a local transformers folder, offline (nothing is downloaded)."""
-    folder = Path(path) if str(path) else default_encoder_path()
+    folder = Path(path).expanduser() if str(path) else default_encoder_path()
     if not (folder / "config.json").is_file():
         raise InputError(f"class_head.text_encoder.path: {str(folder)!r} is not a transformers folder "
                          "(no config.json)")
