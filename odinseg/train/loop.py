@@ -350,10 +350,16 @@ def train(config: ExperimentConfig, run_dir: str | Path, *, resume: bool = False
     """Train (or resume) a run into ``run_dir``; see the module docstring."""
     run_dir = Path(run_dir)
     context = init_distributed(config.train.device)
+    # process-wide torch settings changed by the run are restored afterwards
+    saved = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled(),
+             torch.get_num_threads(), torch.backends.cudnn.benchmark, torch.backends.cudnn.deterministic)
     try:
         return _train(config, run_dir, context, resume=resume, build_model=build_model,
                       show_progress=show_progress)
     finally:
+        torch.use_deterministic_algorithms(saved[0], warn_only=saved[1])
+        torch.set_num_threads(saved[2])
+        torch.backends.cudnn.benchmark, torch.backends.cudnn.deterministic = saved[3], saved[4]
         shutdown_distributed()
 
 
