@@ -289,3 +289,40 @@ def test_bad_targets_give_clear_errors():
         SetCriterion(LossConfig(), 5)(output, targets, [0])
     with pytest.raises(ValueError, match="one per sample"):
         SetCriterion(LossConfig(), 4)(output, targets, [0, 1])
+
+
+def test_real_odin_outputs_train_in_2d_and_3d():
+    """The criterion on ODIN's own outputs (2D ImageBatch and 3D SceneBatch): finite loss,
+    gradients reach the mask head and the class head."""
+    from _train_fixtures import make_floor_scene
+
+    from odinseg.config import apply_overrides
+    from odinseg.data.classes import scannet20
+    from odinseg.model.batch import ImageBatch, SceneBatch
+    from odinseg.model.odin import ODIN
+    from odinseg.model.presets import odin_tiny
+    from odinseg.train.data import instance_targets_2d, instance_targets_3d
+
+    torch.manual_seed(0)
+    classes = scannet20()
+    model = ODIN(apply_overrides(odin_tiny(len(classes)), ["decoder.num_queries=8", "decoder.layers=2",
+                                                           "pixel_decoder.num_layers=1"]))
+    criterion = SetCriterion(LossConfig(num_points=200), len(classes))
+    scene = make_floor_scene(hw=(24, 32)).select_views([0, 3])
+    losses = {}
+    for mode in ("2d", "3d"):
+        model.zero_grad()
+        if mode == "2d":
+            inputs = ImageBatch(scene.rgb)
+            targets = [instance_targets_2d(scene.instance[v], scene.semantic[v], classes) for v in range(2)]
+        else:
+            inputs = SceneBatch.from_scenes([scene])
+            targets = [instance_targets_3d(scene, classes)]
+        out = criterion(model(inputs), targets, list(range(len(targets))))
+        out.loss.backward()
+        grads = {n: p.grad for n, p in model.named_parameters() if p.grad is not None}
+        assert torch.isfinite(out.loss) and out.terms["num_masks"] > 0
+        assert all(torch.isfinite(g).all() for g in grads.values())
+        assert any("mask_decoder" in n and float(g.abs().sum()) > 0 for n, g in grads.items())
+        losses[mode] = out.terms
+    assert losses["3d"]["loss_mask"] > 0 and losses["2d"]["loss_mask"] > 0
