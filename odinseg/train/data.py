@@ -230,8 +230,10 @@ class _SceneCache:
         return scene
 
 
-class SceneDataset:
-    """3D training samples; indexed by :class:`SampleKey` (see the module docstring)."""
+class _ScenesDataset:
+    """Scene folders read through a per-worker cache; items are scenes."""
+
+    load_mesh: bool
 
     def __init__(self, folders: list[Path], classes: ClassList, config: DataConfig,
                  augment: AugmentConfig):
@@ -241,10 +243,16 @@ class SceneDataset:
         self.classes = classes
         self.config = config
         self.augment = augment
-        self.read = _SceneCache(folders, config, load_mesh=True)
+        self.read = _SceneCache(folders, config, load_mesh=self.load_mesh)
 
     def __len__(self) -> int:
         return len(self.folders)
+
+
+class SceneDataset(_ScenesDataset):
+    """3D training samples; indexed by :class:`SampleKey` (see the module docstring)."""
+
+    load_mesh = True
 
     def __getitem__(self, key: SampleKey) -> Sample:
         rng = np.random.default_rng(key.seed)
@@ -261,24 +269,14 @@ class SceneDataset:
         return Sample(targets=targets, seed=key.seed, scene_id=scene.scene_id, scene=scene)
 
 
-class ImageDataset:
+class ImageDataset(_ScenesDataset):
     """2D training samples: one frame of a scene with its per-frame instance masks.
 
     Items are scenes; each sample takes a random frame of its scene (so an epoch sees every
     scene once, whatever its length).
     """
 
-    def __init__(self, folders: list[Path], classes: ClassList, config: DataConfig,
-                 augment: AugmentConfig):
-        if not folders:
-            raise InputError("training scenes: expected at least one scene folder, got none")
-        self.folders = folders
-        self.classes = classes
-        self.augment = augment
-        self.read = _SceneCache(folders, config, load_mesh=False)
-
-    def __len__(self) -> int:
-        return len(self.folders)
+    load_mesh = False
 
     def __getitem__(self, key: SampleKey) -> Sample:
         rng = np.random.default_rng(key.seed)
