@@ -21,15 +21,6 @@ from odinseg.model.fusion import (
 from odinseg.model.position import XYZPositionEncoding, sine_position_2d
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: a second torch thread only adds synchronisation (badly so on shared cores)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def _random_attention_inputs(n=37, d=16, k=5, seed=0, dtype=torch.float64):
     gen = torch.Generator().manual_seed(seed)
     query = torch.randn(n, d, generator=gen, dtype=dtype)

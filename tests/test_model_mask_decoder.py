@@ -22,15 +22,6 @@ from odinseg.model.mask_decoder import (
 )
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: a second torch thread only adds synchronisation (badly so on shared cores)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def test_finalize_attention_mask_rules():
     mask = torch.tensor([[[True, False, True], [True, True, True]],
                          [[True, True, True], [False, True, True]]])

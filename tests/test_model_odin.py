@@ -13,15 +13,6 @@ from odinseg.model.batch import ImageBatch, SceneBatch
 from odinseg.model.odin import ODIN, ODINConfig
 from odinseg.model.presets import odin_tiny
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: a second torch thread only adds synchronisation (badly so on shared cores)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
 H, W = 32, 48  # padded to 32 x 64
 
 

@@ -2,21 +2,11 @@
 
 from __future__ import annotations
 
-import pytest
 import torch
 
 from odinseg.model.batch import SceneBatch
 from odinseg.model.fusion import build_voxel_level
 from odinseg.model.target import build_targets, points_near_views, pool_tokens, voxel_segments
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: a second torch thread only adds synchronisation (badly so on shared cores)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 def _sensor_level():
