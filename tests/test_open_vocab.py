@@ -190,9 +190,12 @@ def test_token_to_class_on_word_pieces(model):
 
 @needs_encoder
 def test_prompt_longer_than_max_tokens(model):
+    # encoded in chunks of 64 tokens (tests/test_prompt_chunks.py); one name must fit alone
     encoder = model.mask_decoder.class_head.text_encoder
+    tokens = encoder(["otherfurniture"] * 1 + [f"class number {i}" for i in range(30)])
+    assert tokens.feats.shape[1] == 64 * 3 and tokens.num_classes == 32
     with pytest.raises(InputError, match="max_tokens=64"):
-        encoder(["otherfurniture"] * 1 + [f"class number {i}" for i in range(30)])
+        encoder([" ".join(["word"] * 70)])
 
 
 @needs_encoder

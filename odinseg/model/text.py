@@ -12,6 +12,12 @@ belong to no class.
 (never downloaded), frozen and outside the module's parameters and state dict, then a trained
 Linear to the decoder width plus a learned token position embedding. ``transformers`` is
 imported only when an encoder is built (the ``openvocab`` extra).
+
+A prompt longer than ``max_tokens`` (ScanNet200's 200 names are 538 MiniLM tokens) is encoded
+in chunks: consecutive runs of whole names, each as long as fits ``max_tokens`` with its
+special tokens, each encoded alone and padded to ``max_tokens``; their tokens are
+concatenated, so S = chunks * max_tokens and the position embedding restarts in every chunk.
+A prompt that fits is one chunk, encoded exactly as a whole.
 """
 
 from __future__ import annotations
@@ -70,7 +76,11 @@ def build_prompt(class_names: Sequence[str]) -> Prompt:
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
         raise InputError(f"class_names: duplicate names after cleaning: {duplicates}")
-    names.append(BACKGROUND)
+    return join_names([*names, BACKGROUND])
+
+
+def join_names(names: Sequence[str]) -> Prompt:
+    """The Prompt of already cleaned ``names`` joined as they are (no background added)."""
     spans, start = [], 0
     for name in names:
         spans.append((start, start + len(name)))
@@ -155,7 +165,8 @@ def load_local_encoder(path: str | os.PathLike) -> tuple[object, nn.Module]:
 class TextEncoder(nn.Module):
     """Frozen transformers encoder -> Linear(hidden, dim), + a learned position per token.
 
-    ``forward(class_names) -> PromptTokens`` with B = 1 and S = ``max_tokens``. The frozen
+    ``forward(class_names) -> PromptTokens`` with B = 1 and S = chunks * ``max_tokens`` (one
+    chunk when the prompt fits; see :meth:`chunks`). The frozen
     encoder is not a registered submodule (its weights stay out of ``parameters()`` and the
     state dict and come from ``path``); ``.to()`` / ``.half()`` still move it. Its output is
     cached per prompt, as it never changes.
@@ -181,10 +192,36 @@ class TextEncoder(nn.Module):
         self._cache.clear()
         return super()._apply(fn, recurse)
 
+    def num_tokens(self, text: str) -> int:
+        """Tokens of ``text``, special tokens included, no padding."""
+        return len(self.tokenizer(text, truncation=False, verbose=False)["input_ids"])
+
+    def chunks(self, prompt: Prompt) -> list[tuple[int, Prompt]]:
+        """The prompt as consecutive sub-prompts of whole names, greedily as long as fit
+        ``max_tokens``: (index of the chunk's first class, sub-prompt). ``[(0, prompt)]`` when
+        the prompt fits; InputError when one name alone does not."""
+        limit = self.config.max_tokens
+        if self.num_tokens(prompt.text) <= limit:
+            return [(0, prompt)]
+        out, first = [], 0
+        while first < prompt.num_classes:
+            count = self.num_tokens(prompt.names[first])
+            if count > limit:
+                raise InputError(f"class_names: {prompt.names[first]!r} alone has {count} tokens, more than "
+                                 f"class_head.text_encoder.max_tokens={limit}")
+            end = first + 1
+            while end < prompt.num_classes and self.num_tokens(SEPARATOR.join(prompt.names[first:end + 1])) <= limit:
+                end += 1
+            out.append((first, join_names(prompt.names[first:end])))
+            first = end
+        return out
+
     def tokenize(self, prompt: Prompt) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """input_ids [S], attention mask [S] and token_class [S] of the prompt (S = max_tokens)."""
+        """input_ids [S], attention mask [S] and token_class [S] of a prompt that fits in one
+        chunk (S = max_tokens)."""
         encoded = self.tokenizer(prompt.text, padding="max_length", max_length=self.config.max_tokens,
-                                 truncation=False, return_offsets_mapping=True, return_tensors="pt")
+                                 truncation=False, return_offsets_mapping=True, return_tensors="pt",
+                                 verbose=False)
         ids = encoded["input_ids"][0]
         if ids.numel() > self.config.max_tokens:
             raise InputError(f"class_names: the prompt has {ids.numel()} tokens, more than "
@@ -197,20 +234,26 @@ class TextEncoder(nn.Module):
 
     @torch.no_grad()
     def encode_frozen(self, prompt: Prompt) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Frozen hidden states [S,hidden], padding [S] bool and token_class [S] (cached)."""
+        """Frozen hidden states [S,hidden], padding [S] bool and token_class [S] (indices into
+        the whole prompt), each the concatenation of its chunks' (cached)."""
         if prompt.text not in self._cache:
-            ids, attention, token_class = self.tokenize(prompt)
             device = self.proj.weight.device
-            hidden = self.encoder(input_ids=ids[None].to(device),
-                                  attention_mask=attention[None].to(device)).last_hidden_state[0]
-            self._cache[prompt.text] = (hidden, attention.to(device) == 0, token_class.to(device))
+            hidden, padding, token_class = [], [], []
+            for first, chunk in self.chunks(prompt):
+                ids, attention, classes = self.tokenize(chunk)
+                hidden.append(self.encoder(input_ids=ids[None].to(device),
+                                           attention_mask=attention[None].to(device)).last_hidden_state[0])
+                padding.append(attention.to(device) == 0)
+                token_class.append(torch.where(classes >= 0, classes + first, classes).to(device))
+            self._cache[prompt.text] = (torch.cat(hidden), torch.cat(padding), torch.cat(token_class))
         return self._cache[prompt.text]
 
     def forward(self, class_names: Sequence[str]) -> PromptTokens:
         prompt = build_prompt(class_names)
         hidden, padding, token_class = self.encode_frozen(prompt)
         feats = self.proj(hidden.to(self.proj.weight.dtype))  # [S,d]
-        return PromptTokens(feats=feats[None], padding=padding[None], pos=self.pos_embed.weight[None],
+        pos = self.pos_embed.weight.repeat(hidden.shape[0] // self.config.max_tokens, 1)  # [S,d], per chunk
+        return PromptTokens(feats=feats[None], padding=padding[None], pos=pos[None],
                             token_class=token_class[None], prompt=prompt)
 
 
@@ -223,6 +266,7 @@ __all__ = [
     "build_prompt",
     "clean_class_name",
     "default_encoder_path",
+    "join_names",
     "load_local_encoder",
     "token_classes",
 ]
