@@ -5,6 +5,9 @@
     result = segmenter.segment_scene(scene)        # odinseg.data.Scene -> SceneInstances
     image = segmenter.segment_image(rgb)           # [H,W,3] / [3,H,W] uint8 -> ImageInstances
 
+    # an open-vocabulary model (class_head.kind "text") segments the classes you name
+    segmenter = odinseg.load_model("ckpt", class_names=["chair", "table", "lamp"])
+
 Targets: the scene's points (mesh vertices) when it has them, else the 2 cm voxels of its
 sensor point cloud (:mod:`odinseg.inference.targets`); superpoints from
 ``odinseg.geometry.segment_points`` when the scene carries no segments. Long sequences run in
@@ -17,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -143,17 +147,44 @@ def _merge_passes(passes: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
     return out_masks, out_classes, out_scores
 
 
+def custom_classes(class_names: Sequence[str]) -> ClassList:
+    """The ClassList of a user's label set: ids 1..C in the given order, names as given, every
+    class an instance class."""
+    ids = tuple(range(1, len(class_names) + 1))
+    return ClassList(name="custom", ids=ids, names=tuple(class_names), instance_ids=ids)
+
+
 class Segmenter:
     """An ODIN model with its label space, ready to segment scenes and images.
 
     model: an ``odinseg.model.odin.ODIN``; classes: the ClassList of its outputs (model class
     i = ``classes.ids[i]``); device: where the model runs.
+
+    class_names: for an open-vocabulary model (``class_head.kind == "text"``) the label set
+    to segment, e.g. ``["chair", "table", "lamp"]``: the names are encoded once and scored by
+    every model call, and ``classes`` becomes :func:`custom_classes` of them (ids 1..C, the
+    names in results, predictions.json, colours and the viewer). None: the checkpoint's label
+    set (the config's ``class_head.class_names``, else the names of ``classes``). A
+    closed-vocabulary model given class_names raises InputError.
     """
 
     def __init__(self, model: torch.nn.Module, classes: ClassList, *, config: SegmenterConfig | None = None,
-                 device: str | torch.device = "cpu") -> None:
+                 device: str | torch.device = "cpu", class_names: Sequence[str] | None = None) -> None:
+        from odinseg.model.open_vocab import TextClassHead, encode_classes
+
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
+        head = model.mask_decoder.class_head
+        self.text = None  # the encoded label set of an open-vocabulary model, passed to every call
+        if class_names is not None and not isinstance(head, TextClassHead):
+            raise InputError("class_names: the model has a closed-vocabulary class head (class_head.kind="
+                             "'linear'); naming classes needs a model trained with class_head.kind='text'")
+        if isinstance(head, TextClassHead):
+            names = class_names if class_names is not None else head.class_names or classes.names
+            with torch.no_grad():
+                self.text = encode_classes(model, names)  # bad names (empty, duplicates) fail here
+            if class_names is not None:
+                classes = custom_classes(class_names)
         self.classes = classes
         self.config = config or SegmenterConfig()
         if self.config.views_per_pass < 1:
@@ -197,7 +228,7 @@ class Segmenter:
         if model_hw != (height, width):
             resized = resize_image(image.permute(1, 2, 0).numpy(), model_hw, nearest=False)
             model_image = torch.from_numpy(np.ascontiguousarray(resized)).permute(2, 0, 1)
-        out = self.model(ImageBatch(model_image[None].to(self.device)))
+        out = self.model(ImageBatch(model_image[None].to(self.device)), text=self.text)
         class_logits = out.class_logits[-1, 0].float().cpu()  # [Q,C+1]
         self._check_outputs(class_logits)
         logits = out.mask_logits[-1, 0].float()[None]  # [1,Q,h,w] at stride 4 of the padded input
@@ -259,7 +290,7 @@ class Segmenter:
         from odinseg.model.batch import SceneBatch
 
         batch = SceneBatch.from_scenes([scene]).to(self.device)
-        out = self.model(batch)
+        out = self.model(batch, text=self.text)
         class_logits = out.class_logits[-1, 0].float().cpu()  # [Q,C+1]
         self._check_outputs(class_logits)
         token_logits = out.mask_logits[0][-1].float().cpu()  # [Q,T]
@@ -381,10 +412,11 @@ def build_model(folder_or_preset: str | Path | None = None):
 
 
 def load_model(folder_or_preset: str | Path | None = None, *, device: str | torch.device = "cpu",
-               **options) -> Segmenter:
+               class_names: Sequence[str] | None = None, **options) -> Segmenter:
     """A :class:`Segmenter` for a checkpoint folder (DESIGN.md section 5: model.safetensors,
     config.yaml, classes.json), a preset name (``"odin_tiny"``..., random weights) or, with
-    None, the shipped model. ``options`` are :class:`SegmenterConfig` fields; they override
+    None, the shipped model. ``class_names``: the label set of an open-vocabulary model (see
+    :class:`Segmenter`). ``options`` are :class:`SegmenterConfig` fields; they override
     the folder's optional ``inference.yaml`` (the settings that suit that model)."""
     from odinseg.config import config_from_dict, config_to_dict, load_config
 
@@ -398,7 +430,7 @@ def load_model(folder_or_preset: str | Path | None = None, *, device: str | torc
                          f"{', '.join(config_to_dict(config))})")
     config = dataclasses.replace(config, **options) if options else config
     config_from_dict(SegmenterConfig, config_to_dict(config))  # type-checks the overrides
-    return Segmenter(model, classes, config=config, device=device)
+    return Segmenter(model, classes, config=config, device=device, class_names=class_names)
 
 
 def save_model(model: torch.nn.Module, config, classes: ClassList, folder: str | Path, *,

@@ -3,7 +3,8 @@
 INPUT is a ScanNet-layout scene folder, a plain folder of colour/depth/pose frames with an
 intrinsics.txt (see :mod:`odinseg.inference.readers`), a ScanNet ``.sens`` file, or an image.
 Everything is written into a temporary folder beside OUT and renamed into place at the end,
-so OUT never holds half-written results.
+so OUT never holds half-written results. An open-vocabulary checkpoint segments the classes
+named with ``--classes chair,table`` / ``--classes-file names.txt``.
 """
 
 from __future__ import annotations
@@ -37,6 +38,12 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-overlays", type=int, default=30, metavar="N",
                         help="draw at most N frames into overlays/, evenly spaced (default 30)")
     parser.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    names = parser.add_mutually_exclusive_group()
+    names.add_argument("--classes", metavar="NAMES", default=None,
+                       help="open-vocabulary models only: the classes to segment, comma-separated "
+                            "(e.g. 'chair,table,lamp'); default: the checkpoint's classes")
+    names.add_argument("--classes-file", metavar="FILE", default=None,
+                       help="like --classes, one class name per line (blank lines skipped)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -84,6 +91,21 @@ def staged_output(out: str | Path, *, overwrite: bool) -> Iterator[Path]:
         staging.rename(out)
 
 
+def class_names_option(args: argparse.Namespace) -> list[str] | None:
+    """The names of ``--classes`` / ``--classes-file`` (stripped), None when neither is given."""
+    from odinseg.errors import InputError
+
+    if args.classes is not None:
+        return [name.strip() for name in args.classes.split(",")]
+    if args.classes_file is None:
+        return None
+    try:
+        lines = Path(args.classes_file).read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as error:
+        raise InputError(f"--classes-file: cannot read {args.classes_file} ({error})") from None
+    return [line.strip() for line in lines if line.strip()]
+
+
 def load_segmenter(args: argparse.Namespace, **extra):
     from odinseg.inference.api import load_model
 
@@ -92,7 +114,7 @@ def load_segmenter(args: argparse.Namespace, **extra):
         options["short_edge"] = args.short_edge or None
     if args.views_per_pass is not None:
         options["views_per_pass"] = args.views_per_pass
-    return load_model(args.checkpoint, device=args.device, **options)
+    return load_model(args.checkpoint, device=args.device, class_names=class_names_option(args), **options)
 
 
 def summarize_scene(result, min_score: float, shown: int = 10) -> list[str]:
