@@ -48,7 +48,7 @@ def main(data: str, out: str, per_rank_batch: int) -> None:
     criterion(output, batch.targets, batch.seeds).loss.backward()
     # distributed validation: each rank evaluates every other scene, rank 0 merges
     from odinseg.train.experiment import load_experiment
-    from odinseg.train.loop import validate
+    from odinseg.train.validation import validate
 
     experiment = load_experiment(None, [f"data.root={data}"])
     metrics = validate(model, list_scenes(data, "val"), classes, experiment, context.device, context=context)

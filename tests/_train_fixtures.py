@@ -114,6 +114,7 @@ class StandInOutput:
     class_logits: torch.Tensor
     mask_logits: object
     point_to_token: list | None = None
+    padded_hw: tuple[int, int] | None = None
 
 
 class StandIn(nn.Module):
@@ -141,7 +142,8 @@ class StandIn(nn.Module):
                 queries = queries + torch.tanh(head(queries))
                 class_logits.append(self.class_head(queries))
                 masks.append(torch.einsum("bqd,bdhw->bqhw", queries, feats))
-            return StandInOutput(torch.stack(class_logits), torch.stack(masks))
+            return StandInOutput(torch.stack(class_logits), torch.stack(masks),
+                                 padded_hw=(4 * feats.shape[2], 4 * feats.shape[3]))
         class_logits, mask_logits, point_to_token = [], [], []
         for b in range(batch.num_scenes):
             views = batch.views_of(b)

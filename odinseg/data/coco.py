@@ -59,18 +59,10 @@ def frame_instances(semantic: np.ndarray, instance: np.ndarray,
     return out
 
 
-def scenes_to_coco(scenes: Iterable[Scene], classes: ClassList, image_dir: str | Path, *,
-                   image_format: str = "png") -> dict:
-    """Writes every frame's colour to ``image_dir`` (``<scene_id>_<frame>.<format>``) and
-    returns the COCO instances dataset (images, annotations, categories) of their labels."""
-    import cv2
-
+def _coco_frames(scenes: Iterable[Scene], classes: ClassList, image_format: str):
+    """Per frame: (COCO image entry, its annotations, rgb [3,H,W] uint8); ids count from 1."""
     mask_utils = _mask_utils()
-    if image_format not in ("png", "jpg"):
-        raise InputError(f"image_format: expected 'png' or 'jpg', got {image_format!r}")
-    image_dir = Path(image_dir)
-    image_dir.mkdir(parents=True, exist_ok=True)
-    images, annotations = [], []
+    image_id = annotation_id = 0
     for index, scene in enumerate(scenes):
         if scene.semantic is None or scene.instance is None:
             raise InputError(f"scene {scene.scene_id or index}: expected per-frame semantic and instance "
@@ -79,25 +71,57 @@ def scenes_to_coco(scenes: Iterable[Scene], classes: ClassList, image_dir: str |
         frame_ids = scene.frame_ids or list(range(scene.num_views))
         semantic, instance = scene.semantic.cpu().numpy(), scene.instance.cpu().numpy()
         for view in range(scene.num_views):
-            image_id = len(images) + 1
-            file_name = f"{name}_{frame_ids[view]:06d}.{image_format}"
-            rgb = scene.rgb[view].permute(1, 2, 0).cpu().numpy()  # [H,W,3]
-            if not cv2.imwrite(str(image_dir / file_name), rgb[:, :, ::-1]):
-                raise OSError(f"cannot write {image_dir / file_name}")
-            images.append({"id": image_id, "file_name": file_name, "height": scene.height,
-                           "width": scene.width})
+            image_id += 1
+            image = {"id": image_id, "file_name": f"{name}_{frame_ids[view]:06d}.{image_format}",
+                     "height": scene.height, "width": scene.width}
+            annotations = []
             for mask, category in frame_instances(semantic[view], instance[view], classes):
+                annotation_id += 1
                 rle = mask_utils.encode(np.asfortranarray(mask.astype(np.uint8)))
                 rows, cols = np.nonzero(mask)
                 x0, y0 = int(cols.min()), int(rows.min())
                 annotations.append({
-                    "id": len(annotations) + 1, "image_id": image_id, "category_id": category,
+                    "id": annotation_id, "image_id": image_id, "category_id": category,
                     "segmentation": {"size": [int(v) for v in rle["size"]],
                                      "counts": rle["counts"].decode("ascii")},
                     "area": int(mask.sum()), "iscrowd": 0,
                     "bbox": [x0, y0, int(cols.max()) + 1 - x0, int(rows.max()) + 1 - y0]})
-    categories = [{"id": int(i), "name": classes.name_of(i)} for i in classes.instance_ids]
-    return {"images": images, "annotations": annotations, "categories": categories}
+            yield image, annotations, scene.rgb[view].cpu()
+
+
+def _categories(classes: ClassList) -> list[dict]:
+    return [{"id": int(i), "name": classes.name_of(i)} for i in classes.instance_ids]
+
+
+def scenes_to_coco_annotations(scenes: Iterable[Scene], classes: ClassList) -> tuple[dict, list[torch.Tensor]]:
+    """The COCO instances dataset of every frame's labels (as :func:`scenes_to_coco`, nothing
+    written) and the frames' colour images ``[3,H,W] uint8`` in ``images`` order."""
+    images, annotations, rgbs = [], [], []
+    for image, frame_annotations, rgb in _coco_frames(scenes, classes, "png"):
+        images.append(image)
+        annotations.extend(frame_annotations)
+        rgbs.append(rgb)
+    return {"images": images, "annotations": annotations, "categories": _categories(classes)}, rgbs
+
+
+def scenes_to_coco(scenes: Iterable[Scene], classes: ClassList, image_dir: str | Path, *,
+                   image_format: str = "png") -> dict:
+    """Writes every frame's colour to ``image_dir`` (``<scene_id>_<frame>.<format>``) and
+    returns the COCO instances dataset (images, annotations, categories) of their labels."""
+    import cv2
+
+    if image_format not in ("png", "jpg"):
+        raise InputError(f"image_format: expected 'png' or 'jpg', got {image_format!r}")
+    image_dir = Path(image_dir)
+    image_dir.mkdir(parents=True, exist_ok=True)
+    images, annotations = [], []
+    for image, frame_annotations, rgb in _coco_frames(scenes, classes, image_format):
+        path = image_dir / image["file_name"]
+        if not cv2.imwrite(str(path), rgb.permute(1, 2, 0).numpy()[:, :, ::-1]):
+            raise OSError(f"cannot write {path}")
+        images.append(image)
+        annotations.extend(frame_annotations)
+    return {"images": images, "annotations": annotations, "categories": _categories(classes)}
 
 
 def export_coco(scenes: Iterable[Scene], classes: ClassList, folder: str | Path, *,
@@ -167,4 +191,4 @@ class CocoInstances:
         return rgb, mask_tensor, torch.tensor(category_ids, dtype=torch.int64), int(image["id"])
 
 
-__all__ = ["CocoInstances", "export_coco", "frame_instances", "scenes_to_coco"]
+__all__ = ["CocoInstances", "export_coco", "frame_instances", "scenes_to_coco", "scenes_to_coco_annotations"]

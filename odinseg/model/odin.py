@@ -16,6 +16,7 @@ visual features (e.g. several class heads) and lets tools inspect them.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -136,8 +137,9 @@ class ODINFeatures:
 
 class ODIN(nn.Module):
     """ODIN (see the module docstring). ``forward(batch, *, mode=None, text=None,
-    generator=None) -> ODINOutput``; ``mode`` defaults to "2d" for an ImageBatch and "3d"
-    for a SceneBatch."""
+    class_names=None, generator=None) -> ODINOutput``; ``mode`` defaults to "2d" for an
+    ImageBatch and "3d" for a SceneBatch; an open-vocabulary model scores ``class_names``
+    (or the encoded ``text``; neither: its default label set)."""
 
     def __init__(self, config: ODINConfig, *, class_head: ClassHead | None = None) -> None:
         super().__init__()
@@ -219,8 +221,15 @@ class ODIN(nn.Module):
         *,
         mode: Literal["2d", "3d"] | None = None,
         text: TextTokens | None = None,
+        class_names: Sequence[str] | None = None,
         generator: torch.Generator | None = None,
     ) -> ODINOutput:
+        if class_names is not None:  # encoded inside forward, so DistributedDataParallel sees it
+            if text is not None:
+                raise InputError("text / class_names: pass one of them, not both")
+            from odinseg.model.open_vocab import encode_classes
+
+            text = encode_classes(self, class_names)
         return self.forward_head(self.forward_features(batch, mode=mode), text=text, generator=generator)
 
     def forward_features(self, batch: ImageBatch | SceneBatch, *,

@@ -188,6 +188,22 @@ def augment_views(scene: Scene, config: AugmentConfig, rng: np.random.Generator)
     )
 
 
+def augment_image(rgb: torch.Tensor, masks: torch.Tensor, config: AugmentConfig,
+                  rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The per-frame augmentations of :func:`augment_views` for an image with instance masks
+    (2D datasets without depth). rgb: [3,H,W] uint8, masks: [K,H,W] bool -> (rgb [3,S,S],
+    masks [K',S,S], kept [K] bool): masks cropped away entirely are dropped."""
+    if rng.random() < config.color_jitter_prob:
+        rgb = color_jitter(rgb, config.color_jitter, rng)
+    transform = sample_frame_transform(tuple(rgb.shape[1:]), config, rng)
+    image = transform.apply(rgb.permute(1, 2, 0).numpy(), nearest=False, pad_value=config.image_pad_value)
+    out_masks = np.stack([transform.apply(m.numpy().astype(np.uint8), nearest=True, pad_value=0) for m in masks]) \
+        if len(masks) else np.zeros((0, *transform.out_hw), dtype=np.uint8)
+    out_masks = torch.from_numpy(out_masks).bool()
+    kept = out_masks.flatten(1).any(1)
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).contiguous(), out_masks[kept], kept
+
+
 # ----------------------------------------------------------------------------- 3D
 
 

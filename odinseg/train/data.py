@@ -9,8 +9,14 @@ every instance (``instance_points`` > 0) whose semantic label is in the class li
 target, the rest is void; the criterion turns it into token masks through
 ``ODINOutput.point_to_token``.
 
-A 2D sample is one augmented frame with its per-frame instance masks (``instance`` /
-``semantic`` images), for 2D-mode batches.
+A 2D sample is one augmented frame with its per-frame instance masks: a frame of a training
+scene (``instance`` / ``semantic`` images, :class:`ImageDataset`) or an image of a COCO
+instances JSON (``data.coco_train``, :class:`CocoImageDataset`), for 2D-mode batches.
+
+Label spaces: the model class indices of a sample's targets are positions in that dataset's
+label set. The 3D scenes use the run's class list minus ``data.holdout_classes``
+(:func:`seen_classes`); a COCO dataset maps its category ids through ``category_to_class``
+(closed vocabulary: into the same list; open vocabulary: its own categories).
 
 Every random choice of a sample comes from a ``numpy.random.Generator`` seeded with the
 sample's own seed (:class:`odinseg.train.distributed.SampleKey`), never from global state.
@@ -29,7 +35,7 @@ import torch
 from odinseg.data.classes import ClassList
 from odinseg.data.scene import Scene
 from odinseg.errors import InputError
-from odinseg.train.augment import AugmentConfig, augment_scene, augment_views
+from odinseg.train.augment import AugmentConfig, augment_image, augment_scene, augment_views
 from odinseg.train.criterion import Targets
 from odinseg.train.distributed import SampleKey
 
@@ -61,6 +67,11 @@ class DataConfig:
     cache_scenes: int = 8  # scenes kept in memory per worker (0: read every time)
     prob_3d: float = 1.0  # joint 2D/3D training: P(3D batch) per step
     batch_size_2d: int = 16
+    coco_train: str = ""  # COCO instances JSON of the 2D batches (empty: the training scenes' frames)
+    coco_val: str = ""  # COCO instances JSON of the 2D validation (empty: the validation scenes' frames)
+    val_2d: bool | None = None  # COCO mask AP during validation (None: when 2D batches are trained)
+    val_2d_frames: int = 10  # frames per validation scene for the 2D validation (evenly spaced)
+    holdout_classes: tuple[str, ...] = ()  # class names left out of training (zero-shot evaluation)
     val_max_frames: int | None = None  # frames per validation scene (evenly spaced; None: all)
     val_max_scenes: int | None = None
     val_target_radius: float = 0.0  # > 0: score only vertices this close to what the views see
@@ -100,6 +111,22 @@ def class_list(name: str) -> ClassList:
     if name not in factories:
         raise InputError(f"data.classes: unknown class list {name!r} (expected one of {list(factories)})")
     return factories[name]()
+
+
+def seen_classes(classes: ClassList, holdout: tuple[str, ...] | list[str]) -> ClassList:
+    """``classes`` without the ``holdout`` class names (the label set a run trains on)."""
+    if not holdout:
+        return classes
+    unknown = [name for name in holdout if name not in classes.names]
+    if unknown:
+        raise InputError(f"data.holdout_classes: {unknown} not in class list {classes.name!r} "
+                         f"(names: {list(classes.names)})")
+    keep = [i for i, name in enumerate(classes.names) if name not in holdout]
+    if not keep:
+        raise InputError("data.holdout_classes: every class is held out; nothing left to train on")
+    ids = tuple(classes.ids[i] for i in keep)
+    return ClassList(name=f"{classes.name}-seen", ids=ids, names=tuple(classes.names[i] for i in keep),
+                     instance_ids=tuple(i for i in classes.instance_ids if i in ids))
 
 
 def _is_scene_folder(path: Path) -> bool:
@@ -288,6 +315,47 @@ class ImageDataset(_ScenesDataset):
         frame = augment_views(scene.select_views([view]), self.augment, rng)
         targets = instance_targets_2d(frame.instance[0], frame.semantic[0], self.classes)
         return Sample(targets=targets, seed=key.seed, scene_id=scene.scene_id, rgb=frame.rgb[0])
+
+
+class CocoImageDataset:
+    """2D training samples from a COCO instances JSON (:class:`odinseg.data.coco.CocoInstances`).
+
+    category_to_class: COCO category id -> model class index; annotations of other categories
+    are left out (held-out classes). Items are images, indexed by :class:`SampleKey`.
+    """
+
+    def __init__(self, json_path: str | Path, category_to_class: dict[int, int], augment: AugmentConfig):
+        from odinseg.data.coco import CocoInstances
+
+        self.images = CocoInstances(json_path)
+        if len(self.images) == 0:
+            raise InputError(f"data.coco_train {json_path}: no images")
+        self.category_to_class = dict(category_to_class)
+        self.augment = augment
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def __getitem__(self, key: SampleKey) -> Sample:
+        rng = np.random.default_rng(key.seed)
+        rgb, masks, category_ids, image_id = self.images[key.index]
+        model_class = torch.tensor([self.category_to_class.get(int(c), -1) for c in category_ids],
+                                   dtype=torch.int64)
+        keep = model_class >= 0
+        rgb, masks, kept = augment_image(rgb, masks[keep], self.augment, rng)
+        return Sample(targets=Targets(classes=model_class[keep][kept], masks=masks), seed=key.seed,
+                      scene_id=f"image{image_id}", rgb=rgb)
+
+
+def coco_categories(json_path: str | Path) -> list[tuple[int, str]]:
+    """(id, name) of the categories of a COCO instances JSON, in file order."""
+    import json
+
+    try:
+        data = json.loads(Path(json_path).read_text())
+        return [(int(c["id"]), str(c["name"])) for c in data["categories"]]
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise InputError(f"COCO instances {str(json_path)!r}: cannot read its categories ({error})") from None
 
 
 def collate(samples: list[Sample]) -> TrainBatch:

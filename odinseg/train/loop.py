@@ -35,16 +35,18 @@ from odinseg.config import config_to_dict, save_config
 from odinseg.data.classes import ClassList
 from odinseg.errors import InputError
 from odinseg.train import checkpoint as ckpt
-from odinseg.train.augment import restrict_targets
 from odinseg.train.criterion import SetCriterion
 from odinseg.train.data import (
+    CocoImageDataset,
     ImageDataset,
     SceneDataset,
     TrainBatch,
     class_list,
+    coco_categories,
     collate,
     has_split,
     list_scenes,
+    seen_classes,
 )
 from odinseg.train.distributed import (
     DistributedContext,
@@ -58,6 +60,7 @@ from odinseg.train.distributed import (
 )
 from odinseg.train.experiment import ExperimentConfig, build_model_config, resolved
 from odinseg.train.optim import build_optimizer, lr_factor, set_learning_rate
+from odinseg.train.validation import scene_frames_as_coco, validate, validate_2d
 
 log = logging.getLogger("odinseg.train")
 
@@ -68,11 +71,57 @@ ModelBuilder = Callable[[ExperimentConfig, ClassList], tuple[torch.nn.Module, An
 
 
 def build_odin(config: ExperimentConfig, classes: ClassList) -> tuple[torch.nn.Module, Any]:
-    """The ODIN model of a run and its ODINConfig."""
+    """The ODIN model of a run and its ODINConfig (an open-vocabulary head's default label
+    set: the names of ``classes``, the label set it trains on)."""
     from odinseg.model.odin import ODIN
 
     model_config = build_model_config(config, len(classes))
+    head = model_config.class_head
+    if head.kind == "text" and not head.class_names:
+        model_config = dataclasses.replace(model_config,
+                                           class_head=dataclasses.replace(head, class_names=tuple(classes.names)))
     return ODIN(model_config), model_config
+
+
+def is_open_vocabulary(model_config: Any) -> bool:
+    """Whether a model config has the text class head (its label set is an input)."""
+    return getattr(getattr(model_config, "class_head", None), "kind", "linear") == "text"
+
+
+@dataclass
+class LabelSets:
+    """The label set (class names) of each batch mode and of validation, and how a COCO
+    training set's categories map onto model classes."""
+
+    train_3d: ClassList
+    names_2d: tuple[str, ...]
+    coco_category_to_class: dict[int, int]
+
+
+def label_sets(config: ExperimentConfig, classes: ClassList, open_vocabulary: bool) -> LabelSets:
+    """What each modality trains on: the 3D scenes ``classes`` minus ``data.holdout_classes``;
+    2D batches the same list, or with ``data.coco_train`` its categories (closed vocabulary:
+    they must be classes of ``classes``; open vocabulary: any names)."""
+    data = config.data
+    if data.holdout_classes and not open_vocabulary:
+        raise InputError("data.holdout_classes: held-out classes can only be scored by the open-vocabulary "
+                         "head (model.class_head.kind=text)")
+    train_3d = seen_classes(classes, data.holdout_classes)
+    names_2d, mapping = train_3d.names, {}
+    if data.coco_train:
+        categories = coco_categories(data.coco_train)
+        if open_vocabulary:
+            kept = [(cid, name) for cid, name in categories if name not in data.holdout_classes]
+            names_2d = tuple(name for _, name in kept)
+            mapping = {cid: index for index, (cid, _) in enumerate(kept)}
+        else:
+            unknown = [f"{name} ({cid})" for cid, name in categories if cid not in classes.ids]
+            if unknown:
+                raise InputError(f"data.coco_train: categories {unknown[:5]} are not in class list "
+                                 f"{classes.name!r} (a closed-vocabulary head trains one label space; "
+                                 "use model.class_head.kind=text for another)")
+            mapping = {cid: train_3d.ids.index(cid) for cid, _ in categories}
+    return LabelSets(train_3d=train_3d, names_2d=names_2d, coco_category_to_class=mapping)
 
 
 @dataclass
@@ -167,7 +216,7 @@ def plot_curves(metrics_path: Path, out_path: Path) -> Path | None:
 
     records = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
     train = [(r["step"], r["loss"]) for r in records if "loss" in r]
-    val_keys = ("val/mAP", "val/AP50", "val/AP25", "val/mIoU")
+    val_keys = ("val/mAP", "val/AP50", "val/AP25", "val/mIoU", "val/unseen_AP50", "val2d/AP", "val2d/AP50")
     val = {key: [(r["step"], r[key]) for r in records if isinstance(r.get(key), (int, float))] for key in val_keys}
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     if train:
@@ -225,86 +274,6 @@ def initialise_from(model: torch.nn.Module, path: str | Path) -> int:
         for name, tensor in matching.items():
             own[name].copy_(tensor.to(own[name].dtype))
     return len(matching)
-
-
-# ----------------------------------------------------------------------------- validation
-
-
-@torch.no_grad()
-def validate(model: torch.nn.Module, folders: list[Path], classes: ClassList, config: ExperimentConfig,
-             device: torch.device, autocast: Callable[[], Any] = nullcontext,
-             context: DistributedContext | None = None) -> dict[str, float]:
-    """3D instance AP and semantic mIoU on validation scenes (no augmentation; every mesh
-    vertex, or with ``data.val_target_radius`` those the views see).
-
-    With several processes each evaluates every G-th scene and rank 0 merges the per-scene
-    statistics (the other ranks return {}).
-    """
-    from odinseg.data.scannet import read_scannet_scene
-    from odinseg.evaluation import InstanceEvaluator, SemanticEvaluator, get_benchmark
-    from odinseg.evaluation.instance import scene_statistics
-    from odinseg.model.batch import SceneBatch
-    from odinseg.model.postprocess import instances_from_logits, semantic_from_logits
-
-    context = context or DistributedContext()
-    benchmark = get_benchmark("scannet200" if classes.name == "scannet200" else "scannet")
-    ignore = [i for i, label in enumerate(classes.ids) if label not in classes.instance_ids]
-    label_ids = torch.tensor(classes.ids, dtype=torch.int64)
-    instance_stats = []
-    semantic = SemanticEvaluator(benchmark)
-    was_training = model.training
-    model.eval()
-    for folder in folders[context.rank::context.world_size]:
-        scene = read_scannet_scene(folder, frame_stride=config.data.frame_stride,
-                                   image_size=config.data.image_size, inpaint_depth=config.data.inpaint_depth,
-                                   label_column=config.data.label_column)
-        if config.data.val_max_frames is not None and scene.num_views > config.data.val_max_frames:
-            keep = np.linspace(0, scene.num_views - 1, config.data.val_max_frames).round().astype(np.int64)
-            scene = scene.select_views(torch.from_numpy(keep))
-        if scene.points is None or scene.instance_points is None or scene.semantic_points is None:
-            raise InputError(f"validation scene {folder}: needs a labelled mesh (ply, segments, aggregation)")
-        if config.data.val_target_radius > 0:  # partial scans: score what the views observe
-            scene = restrict_targets(scene, config.data.val_target_radius, config.augment.target_stride)
-        if not config.data.use_segments:
-            scene = dataclasses.replace(scene, segments=None)
-        with autocast():
-            output = model(SceneBatch.from_scenes([scene]).to(device))
-        class_logits = output.class_logits[-1, 0].float()
-        mask_logits = output.mask_logits[0][-1].float()
-        point_to_token = output.point_to_token[0]
-        masks, model_classes, scores = instances_from_logits(class_logits, mask_logits, ignore_classes=ignore)
-        instance = scene.instance_points.numpy()
-        semantic_gt = scene.semantic_points.numpy()
-        gt = np.where(instance > 0, semantic_gt * 1000 + instance, 0)
-        stats = scene_statistics(gt, masks[:, point_to_token].cpu().numpy(),
-                                 label_ids[model_classes.cpu()].numpy(), scores.cpu().numpy(), benchmark,
-                                 scene_id=scene.scene_id)
-        instance_stats.append((scene.scene_id, stats))
-        predicted = semantic_from_logits(class_logits, mask_logits)[point_to_token].cpu()
-        semantic.add(scene.scene_id, semantic_gt, label_ids[predicted].numpy())
-    model.train(was_training)
-
-    parts = [(instance_stats, semantic.confusion)]
-    if context.distributed:
-        import torch.distributed as dist
-
-        parts = [None] * context.world_size if context.is_main else None
-        dist.gather_object((instance_stats, semantic.confusion), parts, dst=0)
-        if not context.is_main:
-            return {}
-    evaluator = InstanceEvaluator(benchmark)
-    merged = sorted((item for part_stats, _ in parts for item in part_stats), key=lambda item: item[0])
-    for scene_id, stats in merged:  # scene order fixed, whatever the number of processes
-        evaluator.add_statistics(scene_id, stats)
-    semantic.confusion = sum(confusion for _, confusion in parts)
-    instance_result = evaluator.result()
-    semantic_result = semantic.result()
-
-    def number(value: Any) -> float:
-        return float("nan") if value is None else float(value)
-
-    return {"val/mAP": number(instance_result["all_ap"]), "val/AP50": number(instance_result["all_ap_50%"]),
-            "val/AP25": number(instance_result["all_ap_25%"]), "val/mIoU": number(semantic_result["miou"])}
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -377,21 +346,25 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
     _configure_torch(cfg, context)
     device = context.device
     classes = class_list(cfg.data.classes)
-
     train_folders = list_scenes(cfg.data.root, cfg.data.train_split)
     val_folders = _validation_folders(cfg) if loop.validate else []
-    datasets: dict[str, Any] = {}
-    if cfg.data.prob_3d > 0:
-        datasets["3d"] = SceneDataset(train_folders, classes, cfg.data, cfg.augment)
-    if cfg.data.prob_3d < 1:
-        datasets["2d"] = ImageDataset(train_folders, classes, cfg.data, cfg.augment)
 
     existing = ckpt.latest_checkpoint(run_dir)
     if existing is not None and not resume:
         raise InputError(f"run folder {run_dir}: already has checkpoints ({existing.name}); "
                          "pass --resume to continue it or choose a new --out")
     seed_everything(derive_seed(loop.seed))  # the same initial weights on every rank
-    model, model_config = build_model(cfg, classes)
+    open_vocabulary = is_open_vocabulary(build_model_config(cfg, len(classes)))
+    labels = label_sets(cfg, classes, open_vocabulary)
+    model, model_config = build_model(cfg, labels.train_3d)
+    datasets: dict[str, Any] = {}
+    names = {"3d": labels.train_3d.names, "2d": labels.names_2d}
+    if cfg.data.prob_3d > 0:
+        datasets["3d"] = SceneDataset(train_folders, labels.train_3d, cfg.data, cfg.augment)
+    if cfg.data.prob_3d < 1:
+        datasets["2d"] = (CocoImageDataset(cfg.data.coco_train, labels.coco_category_to_class, cfg.augment)
+                          if cfg.data.coco_train else ImageDataset(train_folders, labels.train_3d, cfg.data,
+                                                                   cfg.augment))
     cfg = resolved(cfg, model_config) if dataclass_like(model_config) else cfg
     model.to(device)
     optimizer = build_optimizer(model, cfg.optim)
@@ -430,8 +403,12 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
         log.info("resumed from %s at step %d", checkpoint, step)
 
     net = wrap_model(model, context)
-    criterion = SetCriterion(cfg.loss, len(classes), all_reduce=all_reduce_sum if context.distributed else None,
-                             world_size=context.world_size)
+    criteria = {mode: SetCriterion(cfg.loss, len(names[mode]), world_size=context.world_size,
+                                   all_reduce=all_reduce_sum if context.distributed else None)
+                for mode in datasets}
+    validate_2d_run = cfg.data.val_2d if cfg.data.val_2d is not None else "2d" in datasets
+    val_2d_set = _validation_2d_set(cfg, classes, val_folders, open_vocabulary) \
+        if loop.validate and validate_2d_run else None
 
     loaders: dict[str, Any] = {}
     for mode, dataset in datasets.items():
@@ -453,7 +430,7 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
                           "scaler": scaler.state_dict() if scaler.is_enabled() else None,
                           "rng": state, "config": config_to_dict(cfg)}
             path = ckpt.save_checkpoint(run_dir, at_step, model_state=model.state_dict(),
-                                        model_config=config_to_dict(model_config), classes=classes.to_json(),
+                                        model_config=config_to_dict(model_config), classes=labels.train_3d.to_json(),
                                         tensors={"optimizer": optimizer.state_dict(), "rng": tensors},
                                         state=state_json, keep_last=loop.keep_checkpoints)
         barrier()
@@ -461,7 +438,13 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
 
     def run_validation(at_step: int) -> dict[str, float]:
         started = time.perf_counter()
-        results = validate(model, val_folders, classes, cfg, device, autocast, context)
+        results = validate(model, val_folders, classes, cfg, device, autocast, context,
+                           class_names=classes.names if open_vocabulary else None,
+                           holdout=cfg.data.holdout_classes) if val_folders else {}
+        if val_2d_set is not None:
+            results.update(validate_2d(model, val_2d_set.gt, val_2d_set.images, val_2d_set.category_ids,
+                                       device, autocast, context, class_names=val_2d_set.class_names,
+                                       ignore_classes=val_2d_set.ignore_classes))
         if context.is_main:
             metrics.write({"step": at_step, **results, "val_seconds": time.perf_counter() - started})
             log.info("step %d validation: %s", at_step,
@@ -489,8 +472,8 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
             batch = batch.to(device)
             sync = micro == loop.grad_accum - 1 or not context.distributed
             with (nullcontext() if sync else net.no_sync()), autocast():
-                output = net(batch.inputs)
-                losses = criterion(output, batch.targets, batch.seeds)
+                output = net(batch.inputs, class_names=list(names[mode])) if open_vocabulary else net(batch.inputs)
+                losses = criteria[mode](output, batch.targets, batch.seeds)
             scaler.scale(losses.loss / loop.grad_accum).backward()
             window_samples += len(batch.seeds) * context.world_size
             for key, value in losses.terms.items():
@@ -524,7 +507,7 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
     progress.close()
     if checkpoint is None or step > checkpoint_step(checkpoint):
         last_checkpoint = save(step) or last_checkpoint
-    if val_folders:
+    if val_folders or val_2d_set is not None:
         last_val = run_validation(step)
     if context.is_main:
         plot_curves(metrics.path, run_dir / "curves.png")
@@ -546,6 +529,44 @@ def checkpoint_step(path: Path) -> int:
 
 def dataclass_like(value: Any) -> bool:
     return dataclasses.is_dataclass(value) and not isinstance(value, type)
+
+
+@dataclass
+class Validation2DSet:
+    """A 2D validation set: COCO ground truth, its images (or loaders), the COCO category of
+    each model class, the prompt (open vocabulary) and the classes never scored as instances."""
+
+    gt: dict
+    images: list[Any]
+    category_ids: list[int]
+    class_names: tuple[str, ...] | None
+    ignore_classes: tuple[int, ...]
+
+
+def _validation_2d_set(config: ExperimentConfig, classes: ClassList, val_folders: list[Path],
+                       open_vocabulary: bool) -> Validation2DSet | None:
+    """``data.coco_val`` or, without it, frames of the validation scenes (None when neither)."""
+    stuff = tuple(i for i, label in enumerate(classes.ids) if label not in classes.instance_ids)
+    if not config.data.coco_val:
+        if not val_folders:
+            return None
+        gt, images = scene_frames_as_coco(val_folders, classes, config, config.data.val_2d_frames)
+        return Validation2DSet(gt, images, list(classes.ids), classes.names if open_vocabulary else None, stuff)
+    import json
+
+    from odinseg.data.coco import CocoInstances
+
+    dataset = CocoInstances(config.data.coco_val)
+    gt = json.loads(Path(config.data.coco_val).read_text())
+    gt["images"] = dataset.images  # CocoInstances' order (by id)
+    images = [lambda index=index: dataset[index][0] for index in range(len(dataset))]
+    categories = coco_categories(config.data.coco_val)
+    if open_vocabulary:  # the validation set's own label space
+        return Validation2DSet(gt, images, [cid for cid, _ in categories], tuple(name for _, name in categories), ())
+    unknown = [f"{name} ({cid})" for cid, name in categories if cid not in classes.ids]
+    if unknown:
+        raise InputError(f"data.coco_val: categories {unknown[:5]} are not in class list {classes.name!r}")
+    return Validation2DSet(gt, images, list(classes.ids), None, stuff)
 
 
 def _validation_folders(config: ExperimentConfig) -> list[Path]:
