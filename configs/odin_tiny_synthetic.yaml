@@ -34,10 +34,10 @@ optim:
   backbone_lr_multiplier: 0.1
   warmup_steps: 100
   warmup_factor: 0.01
-  lr_drops: [8000]
+  lr_drops: [4500]
   grad_clip_norm: 0.01
 train:
-  max_steps: 10000
+  max_steps: 5000
   checkpoint_every: 50
   keep_checkpoints: 3
   val_every: 400
