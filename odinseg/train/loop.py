@@ -90,8 +90,8 @@ def is_open_vocabulary(model_config: Any) -> bool:
 
 @dataclass
 class LabelSets:
-    """The label set (class names) of each batch mode and of validation, and how a COCO
-    training set's categories map onto model classes."""
+    """What a run trains on: the 3D label set (also the checkpoint's), the class names of the
+    2D batches, and how a COCO training set's category ids map onto 2D model classes."""
 
     train_3d: ClassList
     names_2d: tuple[str, ...]
