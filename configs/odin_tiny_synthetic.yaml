@@ -34,10 +34,10 @@ optim:
   backbone_lr_multiplier: 0.1
   warmup_steps: 100
   warmup_factor: 0.01
-  lr_drops: [4500]
+  lr_drops: [4100]
   grad_clip_norm: 0.01
 train:
-  max_steps: 5000
+  max_steps: 4500
   checkpoint_every: 50
   keep_checkpoints: 3
   val_every: 400
