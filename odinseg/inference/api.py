@@ -219,7 +219,7 @@ class Segmenter:
         downscaled (``short_edge``) the masks (bilinear) and the semantic map (nearest) are
         resized back to the image, so memory stays O(K*H*W) bools, not O(Q*H*W) floats."""
         from odinseg.model.batch import ImageBatch
-        from odinseg.model.postprocess import semantic_from_logits
+        from odinseg.model.postprocess import image_mask_logits, semantic_from_logits
 
         image = _image_tensor(rgb)
         height, width = image.shape[1:]
@@ -231,10 +231,7 @@ class Segmenter:
         out = self.model(ImageBatch(model_image[None].to(self.device)), text=self.text)
         class_logits = out.class_logits[-1, 0].float().cpu()  # [Q,C+1]
         self._check_outputs(class_logits)
-        logits = out.mask_logits[-1, 0].float()[None]  # [1,Q,h,w] at stride 4 of the padded input
-        padded = tuple(int(s) for s in out.padded_hw)
-        logits = torch.nn.functional.interpolate(logits, size=padded, mode="bilinear", align_corners=False)
-        logits = logits[0, :, :model_hw[0], :model_hw[1]].cpu().flatten(1)  # [Q,h*w]
+        logits = image_mask_logits(out.mask_logits[-1, 0].float(), out.padded_hw, model_hw).cpu().flatten(1)  # [Q,h*w]
         masks, classes, scores = self._instances(class_logits, logits)
         semantic = self._label_ids(semantic_from_logits(class_logits, logits)).reshape(model_hw)
         masks = masks.reshape(-1, *model_hw)

@@ -77,6 +77,14 @@ def instances_from_logits(
     return masks, classes, class_scores * mask_scores
 
 
+def image_mask_logits(mask_logits: torch.Tensor, padded_hw: Sequence[int], image_hw: Sequence[int]) -> torch.Tensor:
+    """2D mask logits at the image's pixels: mask_logits [Q,h,w] (stride 4 of the padded input)
+    -> bilinear to ``padded_hw``, cropped to ``image_hw`` -> [Q,H,W]."""
+    padded = tuple(int(s) for s in padded_hw)
+    logits = torch.nn.functional.interpolate(mask_logits[None], size=padded, mode="bilinear", align_corners=False)
+    return logits[0, :, :int(image_hw[0]), :int(image_hw[1])]
+
+
 def semantic_from_logits(
     class_logits: torch.Tensor,
     mask_logits: torch.Tensor,

@@ -163,18 +163,24 @@ def sample_frame_transform(in_hw: tuple[int, int], config: AugmentConfig,
     return FrameTransform(in_hw, resized, (y0, x0), (size, size))
 
 
+def augment_frame(rgb: torch.Tensor, config: AugmentConfig,
+                  rng: np.random.Generator) -> tuple[np.ndarray, FrameTransform]:
+    """One frame's colour jitter and scale / crop / pad: rgb [3,H,W] uint8 -> ([S,S,3] uint8,
+    the transform, for the frame's depth, labels and K)."""
+    if rng.random() < config.color_jitter_prob:
+        rgb = color_jitter(rgb, config.color_jitter, rng)
+    transform = sample_frame_transform(tuple(rgb.shape[1:]), config, rng)
+    return transform.apply(rgb.permute(1, 2, 0).numpy(), nearest=False, pad_value=config.image_pad_value), transform
+
+
 def augment_views(scene: Scene, config: AugmentConfig, rng: np.random.Generator) -> Scene:
     """Colour jitter and scale / crop / pad of every view (K adjusted); points untouched."""
     rgb, depth, intrinsics = [], [], []
     labels: dict[str, list[np.ndarray]] = {name: [] for name in ("semantic", "instance")
                                            if getattr(scene, name) is not None}
     for v in range(scene.num_views):
-        frame_rgb = scene.rgb[v]
-        if rng.random() < config.color_jitter_prob:
-            frame_rgb = color_jitter(frame_rgb, config.color_jitter, rng)
-        transform = sample_frame_transform((scene.height, scene.width), config, rng)
-        rgb.append(transform.apply(frame_rgb.permute(1, 2, 0).numpy(), nearest=False,
-                                   pad_value=config.image_pad_value))
+        frame_rgb, transform = augment_frame(scene.rgb[v], config, rng)
+        rgb.append(frame_rgb)
         depth.append(transform.apply(scene.depth[v].numpy(), nearest=True, pad_value=0.0))
         intrinsics.append(transform.intrinsics(scene.intrinsics[v].numpy()))
         for name, stack in labels.items():
@@ -193,10 +199,7 @@ def augment_image(rgb: torch.Tensor, masks: torch.Tensor, config: AugmentConfig,
     """The per-frame augmentations of :func:`augment_views` for an image with instance masks
     (2D datasets without depth). rgb: [3,H,W] uint8, masks: [K,H,W] bool -> (rgb [3,S,S],
     masks [K',S,S], kept [K] bool): masks cropped away entirely are dropped."""
-    if rng.random() < config.color_jitter_prob:
-        rgb = color_jitter(rgb, config.color_jitter, rng)
-    transform = sample_frame_transform(tuple(rgb.shape[1:]), config, rng)
-    image = transform.apply(rgb.permute(1, 2, 0).numpy(), nearest=False, pad_value=config.image_pad_value)
+    image, transform = augment_frame(rgb, config, rng)
     out_masks = np.stack([transform.apply(m.numpy().astype(np.uint8), nearest=True, pad_value=0) for m in masks]) \
         if len(masks) else np.zeros((0, *transform.out_hw), dtype=np.uint8)
     out_masks = torch.from_numpy(out_masks).bool()

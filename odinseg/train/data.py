@@ -347,13 +347,17 @@ class CocoImageDataset:
                       scene_id=f"image{image_id}", rgb=rgb)
 
 
+def category_pairs(categories: list[dict]) -> list[tuple[int, str]]:
+    """(id, name) of COCO category entries, in their order."""
+    return [(int(c["id"]), str(c["name"])) for c in categories]
+
+
 def coco_categories(json_path: str | Path) -> list[tuple[int, str]]:
     """(id, name) of the categories of a COCO instances JSON, in file order."""
     import json
 
     try:
-        data = json.loads(Path(json_path).read_text())
-        return [(int(c["id"]), str(c["name"])) for c in data["categories"]]
+        return category_pairs(json.loads(Path(json_path).read_text())["categories"])
     except (OSError, ValueError, KeyError, TypeError) as error:
         raise InputError(f"COCO instances {str(json_path)!r}: cannot read its categories ({error})") from None
 

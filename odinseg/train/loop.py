@@ -41,6 +41,7 @@ from odinseg.train.data import (
     ImageDataset,
     SceneDataset,
     TrainBatch,
+    category_pairs,
     class_list,
     coco_categories,
     collate,
@@ -560,7 +561,7 @@ def _validation_2d_set(config: ExperimentConfig, classes: ClassList, val_folders
     gt = json.loads(Path(config.data.coco_val).read_text())
     gt["images"] = dataset.images  # CocoInstances' order (by id)
     images = [lambda index=index: dataset[index][0] for index in range(len(dataset))]
-    categories = coco_categories(config.data.coco_val)
+    categories = category_pairs(gt["categories"])
     if open_vocabulary:  # the validation set's own label space
         return Validation2DSet(gt, images, [cid for cid, _ in categories], tuple(name for _, name in categories), ())
     unknown = [f"{name} ({cid})" for cid, name in categories if cid not in classes.ids]

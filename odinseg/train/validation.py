@@ -148,16 +148,13 @@ def image_instances(model: torch.nn.Module, rgb: torch.Tensor, *, class_names: S
                     ignore_classes: Sequence[int], topk: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Instances of one image at its own size. rgb: [3,H,W] uint8 -> (masks [K,H,W] bool,
     model classes [K], scores [K])."""
-    from torch.nn import functional as F
-
     from odinseg.model.batch import ImageBatch
-    from odinseg.model.postprocess import instances_from_logits
+    from odinseg.model.postprocess import image_mask_logits, instances_from_logits
 
     batch = ImageBatch(rgb[None])
     out = model(batch) if class_names is None else model(batch, class_names=list(class_names))
     height, width = rgb.shape[1:]
-    logits = F.interpolate(out.mask_logits[-1, :1].float(), size=tuple(int(s) for s in out.padded_hw),
-                           mode="bilinear", align_corners=False)[0, :, :height, :width]  # [Q,H,W]
+    logits = image_mask_logits(out.mask_logits[-1, 0].float(), out.padded_hw, (height, width))  # [Q,H,W]
     masks, classes, scores = instances_from_logits(out.class_logits[-1, 0].float(), logits.flatten(1),
                                                    topk=topk, ignore_classes=ignore_classes)
     return masks.view(-1, height, width), classes, scores
@@ -183,7 +180,8 @@ def validate_2d(model: torch.nn.Module, gt: dict, images: Sequence[Callable[[], 
     model.eval()
     results = []
     lookup = torch.tensor(list(category_ids), dtype=torch.int64)
-    scored = torch.tensor([c in {cat["id"] for cat in gt["categories"]} for c in category_ids])
+    gt_categories = {cat["id"] for cat in gt["categories"]}
+    scored = torch.tensor([c in gt_categories for c in category_ids])
     for index in range(context.rank, len(images), context.world_size):
         rgb = images[index]() if callable(images[index]) else images[index]
         with autocast():
