@@ -73,6 +73,31 @@ def test_joint_2d_and_3d_batches(data, tmp_path):
     assert state["consumed"] == {"3d": 2 * modes.count("3d"), "2d": 2 * modes.count("2d")}
 
 
+@pytest.mark.parametrize("clock", ["cpu", "wall"])
+def test_time_budget_stops_and_the_clock_survives_resume(data, tmp_path, clock):
+    # a budget below one step's time: exactly one step, then the usual final checkpoint
+    budget = ["train.max_seconds=1e-6", f"train.budget_clock={clock}"]
+    config = load_experiment(None, [f"data.root={data}", "train.max_steps=50", "train.validate=false",
+                                    "train.checkpoint_every=0", *budget, *BASE])
+    run = tmp_path / "run"
+    assert train(config, run, build_model=build_stand_in, show_progress=False).step == 1
+    state = json.loads((run / "checkpoints" / "step_1" / "state.json").read_text())
+    assert state["clock"]["wall_seconds"] > 0 and state["clock"]["cpu_seconds"] > 0
+    (first,) = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert first["step"] == 1 and first["train_seconds"] == state["clock"]["wall_seconds"]
+    assert first["samples"] == {"3d": 2, "2d": 0}  # batch_size 2
+
+    # no budget: resuming continues both the steps and the clock where the checkpoint left them
+    more = load_experiment(None, [f"data.root={data}", "train.max_steps=3", "train.validate=false",
+                                  "train.checkpoint_every=0", *BASE])
+    assert train(more, run, resume=True, build_model=build_stand_in, show_progress=False).step == 3
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [1, 2, 3]
+    seconds = [r["train_seconds"] for r in records]
+    assert seconds == sorted(seconds) and seconds[0] < seconds[1]
+    assert records[-1]["samples"] == {"3d": 6, "2d": 0}
+
+
 def test_cli_errors_are_one_line(data, tmp_path, capsys):
     bad = tmp_path / "bad.yaml"
     bad.write_text("optim:\n  learning_rate: 1.0\n")
@@ -88,6 +113,12 @@ def test_cli_errors_are_one_line(data, tmp_path, capsys):
     assert "data root: not set" in capsys.readouterr().err
     assert main(["train", "--config", str(good), "--out", str(tmp_path / "r"), "--data", str(tmp_path / "nope")]) == 2
     assert "not a folder" in capsys.readouterr().err
+    assert main(["train", "--config", str(good), "--out", str(tmp_path / "r"), "--data", str(data),
+                 "train.max_seconds=-5"]) == 2
+    assert "train.max_seconds: expected >= 0" in capsys.readouterr().err
+    assert main(["train", "--config", str(good), "--out", str(tmp_path / "r"), "--data", str(data),
+                 "train.budget_clock=gpu"]) == 2
+    assert "train.budget_clock" in capsys.readouterr().err
 
 
 def test_shipped_configs_load():

@@ -33,6 +33,11 @@ class LoopConfig:
     """Steps, precision, logging, checkpoints and validation."""
 
     max_steps: int = 1000
+    # also stop once training (validation and checkpoints excluded) has run this many seconds of
+    # ``budget_clock``: "wall" (elapsed), or "cpu" (this process's CPU time: immune to time
+    # slices lost to other jobs on a shared machine when single-threaded); 0: no time limit
+    max_seconds: float = 0.0
+    budget_clock: Literal["wall", "cpu"] = "wall"
     grad_accum: int = 1  # micro-batches per optimiser step
     amp: Literal["off", "bf16", "fp16"] = "bf16"  # CUDA only; CPU runs in fp32
     device: Literal["auto", "cpu", "cuda"] = "auto"

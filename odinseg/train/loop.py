@@ -169,6 +169,32 @@ def set_rng_state(tensors: dict[str, Any], state: dict[str, Any]) -> None:
 # ----------------------------------------------------------------------------- metrics
 
 
+@dataclass
+class TrainingClock:
+    """Seconds spent in training steps (validation and checkpoints excluded), kept across resumes.
+
+    ``wall_seconds`` is elapsed time; ``cpu_seconds`` this process's CPU time, which a shared
+    machine's other jobs do not inflate (one thread, in-process data loading).
+    """
+
+    wall_seconds: float = 0.0
+    cpu_seconds: float = 0.0
+
+    def start(self) -> None:
+        self._started = (time.perf_counter(), time.process_time())
+
+    def stop(self) -> None:
+        wall, cpu = self._started
+        self.wall_seconds += time.perf_counter() - wall
+        self.cpu_seconds += time.process_time() - cpu
+
+    def spent(self, budget: float, clock: str) -> bool:
+        return budget > 0 and (self.cpu_seconds if clock == "cpu" else self.wall_seconds) >= budget
+
+    def record(self) -> dict[str, float]:
+        return {"train_seconds": self.wall_seconds, "train_cpu_seconds": self.cpu_seconds}
+
+
 class MetricsLog:
     """RUN/metrics.jsonl (+ TensorBoard when installed); rank 0 only."""
 
@@ -346,6 +372,8 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
     if loop.max_steps < 0 or loop.grad_accum < 1:
         raise InputError(f"train.max_steps / train.grad_accum: expected >= 0 / >= 1, "
                          f"got {loop.max_steps} / {loop.grad_accum}")
+    if not loop.max_seconds >= 0:
+        raise InputError(f"train.max_seconds: expected >= 0 (0: no time limit), got {loop.max_seconds}")
     if not 0.0 <= cfg.data.prob_3d <= 1.0:
         raise InputError(f"config key 'data.prob_3d': expected a probability in [0, 1], got {cfg.data.prob_3d}")
     if not cfg.data.root:
@@ -379,6 +407,7 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
     autocast = _autocast_factory(loop.amp, device)
 
     step, consumed = 0, {"3d": 0, "2d": 0}
+    clock = TrainingClock()
     checkpoint = ckpt.latest_checkpoint(run_dir) if resume else None
     if checkpoint is None and loop.init_weights:
         loaded_names = initialise_from(model, loop.init_weights)
@@ -397,6 +426,7 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
             set_rng_state(loaded.tensors["rng"], loaded.state["rng"])
         step = loaded.step
         consumed = dict(loaded.state["consumed"])
+        clock = TrainingClock(**loaded.state.get("clock", {}))
         changed = _changed_keys(loaded.state.get("config", {}), config_to_dict(cfg))
         if changed:
             log.warning("resuming with a changed config: %s", ", ".join(changed[:10]))
@@ -418,6 +448,8 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
         if loop.validate and validate_2d_run else None
 
     loaders: dict[str, Any] = {}
+    # items per global batch: 3D scene samples / 2D images
+    per_batch = {"3d": cfg.data.batch_size * context.world_size, "2d": cfg.data.batch_size_2d * context.world_size}
     for mode, dataset in datasets.items():
         batch_size = cfg.data.batch_size if mode == "3d" else cfg.data.batch_size_2d
         camera_drop = (cfg.data.camera_drop_prob, cfg.data.num_frames) if mode == "3d" else (0.0, 0)
@@ -435,7 +467,7 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
             state_json = {"step": at_step, "consumed": consumed, "world_size": context.world_size,
                           "scheduler": {"step": at_step, "lr_factor": lr_factor(at_step, cfg.optim)},
                           "scaler": scaler.state_dict() if scaler.is_enabled() else None,
-                          "rng": state, "config": config_to_dict(cfg)}
+                          "clock": dataclasses.asdict(clock), "rng": state, "config": config_to_dict(cfg)}
             path = ckpt.save_checkpoint(run_dir, at_step, model_state=model.state_dict(),
                                         model_config=config_to_dict(model_config), classes=labels.train_3d.to_json(),
                                         tensors={"optimizer": optimizer.state_dict(), "rng": tensors},
@@ -453,7 +485,8 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
                                        device, autocast, context, class_names=val_2d_set.class_names,
                                        ignore_classes=val_2d_set.ignore_classes))
         if context.is_main:
-            metrics.write({"step": at_step, **results, "val_seconds": time.perf_counter() - started})
+            metrics.write({"step": at_step, **results, **clock.record(),
+                           "val_seconds": time.perf_counter() - started})
             log.info("step %d validation: %s", at_step,
                      ", ".join(f"{k.removeprefix('val/')} {v:.3f}" for k, v in results.items()))
         return results
@@ -466,7 +499,17 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
     last_checkpoint = checkpoint
     last_val: dict[str, float] = {}
     window_start, window_samples = time.perf_counter(), 0
-    while step < loop.max_steps:
+    def out_of_time() -> bool:
+        spent = clock.spent(loop.max_seconds, loop.budget_clock)
+        if context.distributed and loop.max_seconds > 0:  # every rank stops at the same step
+            flag = torch.tensor([float(spent)], device=device)
+            all_reduce_sum(flag)
+            spent = flag.item() > 0
+        return spent
+
+    budget_spent = out_of_time()
+    while step < loop.max_steps and not budget_spent:
+        clock.start()
         # Everything random in this step derives from (seed, step, rank).
         seed_everything(derive_seed(loop.seed, _STEP_RNG, step, context.rank))
         modality_rng = np.random.default_rng(derive_seed(loop.seed, _MODALITY_RNG, step))
@@ -496,20 +539,25 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
         scaler.update()
         optimizer.zero_grad(set_to_none=True)
         step += 1
+        clock.stop()
+        budget_spent = out_of_time()
         progress.update(1)
 
-        if step % loop.log_every == 0 or step == loop.max_steps:
+        if step % loop.log_every == 0 or step == loop.max_steps or budget_spent:
             elapsed = max(time.perf_counter() - window_start, 1e-9)
             record = {"step": step, "mode": mode, "lr": lr, "grad_norm": float(grad_norm), **terms,
-                      "samples_per_s": window_samples / elapsed}
+                      "samples_per_s": window_samples / elapsed, **clock.record(),
+                      "samples": {mode: count * per_batch[mode] for mode, count in consumed.items()}}
             if device.type == "cuda":
                 record["max_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
             metrics.write(record)
             progress.set_postfix(loss=f"{terms['loss']:.3f}", rate=f"{window_samples / elapsed:.2f}/s")
             window_start, window_samples = time.perf_counter(), 0
-        if loop.checkpoint_every > 0 and step % loop.checkpoint_every == 0 and step < loop.max_steps:
+        if loop.checkpoint_every > 0 and step % loop.checkpoint_every == 0 and step < loop.max_steps \
+                and not budget_spent:
             last_checkpoint = save(step) or last_checkpoint
-        if loop.val_every > 0 and step % loop.val_every == 0 and step < loop.max_steps:
+        if loop.val_every > 0 and step % loop.val_every == 0 and step < loop.max_steps \
+                and not budget_spent:
             last_val = run_validation(step)
     progress.close()
     if checkpoint is None or step > checkpoint_step(checkpoint):
