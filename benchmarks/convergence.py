@@ -55,6 +55,8 @@ VARIANTS: dict[str, tuple[tuple[str, ...], str]] = {
     "crop_96": (("augment.crop_size=96", "loss.num_points=1764"), "96x96 crops (cheaper steps)"),
     "points_half": (("loss.num_points=1568",), "half the sampled mask points"),
     "no_object_0.2": (("loss.no_object_weight=0.2",), "no-object weight x2"),
+    # data.root comes from --extra-data: more training rooms, the same validation rooms
+    "more_scenes": ((), "training on the rooms of --extra-data"),
 }
 SCORES = ("val/AP50", "val/mIoU", "val2d/AP50", "val/AP25", "val/mAP")
 INIT_RUN = "init"
@@ -71,7 +73,8 @@ def shared_overrides(args: argparse.Namespace) -> list[str]:
 def train_command(args: argparse.Namespace, name: str) -> list[str]:
     run = Path(args.out) / name
     extra = ["train.max_steps=0", "train.max_seconds=0"] if name == INIT_RUN else list(VARIANTS[name][0])
-    return [sys.executable, "-m", "odinseg", "train", "--config", str(args.config), "--data", str(args.data),
+    data = args.extra_data if name == "more_scenes" else args.data
+    return [sys.executable, "-m", "odinseg", "train", "--config", str(args.config), "--data", str(data),
             "--out", str(run), "--resume", *shared_overrides(args), *extra]
 
 
@@ -115,7 +118,7 @@ def collect(args: argparse.Namespace, names: list[str]) -> dict:
     out = Path(args.out)
     start = curve(out / INIT_RUN)
     results: dict = {"_meta": {"command": " ".join(sys.argv), "config": str(args.config), "init": str(args.init),
-                               "data": str(args.data), "cpu_budget_s": args.cpu_budget, "val_every": args.val_every,
+                               "data": str(args.data), "extra_data": str(args.extra_data), "cpu_budget_s": args.cpu_budget, "val_every": args.val_every,
                                "shared_overrides": list(args.set), "hardware": hardware()}}
     for name in names:
         points = curve(out / name)
@@ -180,6 +183,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, help="odinseg synth folder with train and val splits")
     p.add_argument("--out", type=Path, required=True, help="folder of the runs")
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
+    p.add_argument("--extra-data", type=Path, help="variant more_scenes: more training rooms, same val split")
     p.add_argument("--init", type=Path, default=DEFAULT_INIT, help="starting weights (checkpoint folder)")
     p.add_argument("--variants", nargs="+", default=["base", "lr_3e-4", "lr_1e-3", "prob3d_0.6"],
                    choices=sorted(VARIANTS))
@@ -202,6 +206,11 @@ def main(argv: list[str] | None = None) -> int:
             parser().error(f"--data {args.data}: expected an odinseg synth folder with splits/val.txt")
         if not Path(args.init).exists():
             parser().error(f"--init {args.init}: no such checkpoint")
+        if "more_scenes" in args.variants:
+            if args.extra_data is None or not (args.extra_data / "splits" / "val.txt").is_file() or \
+                    (args.extra_data / "splits" / "val.txt").read_text() != (args.data / "splits" / "val.txt").read_text():
+                parser().error("more_scenes: expected --extra-data DIR, an odinseg synth folder with the same "
+                               "splits/val.txt as --data")
         with ThreadPoolExecutor(max_workers=args.parallel) as pool:
             codes = list(pool.map(lambda name: run_one(args, name), [INIT_RUN, *args.variants]))
         if any(codes):

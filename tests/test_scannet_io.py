@@ -19,7 +19,9 @@ from odinseg.data.scannet import (
     TSV_COLUMNS,
     read_label_tsv,
     read_mesh,
+    read_scannet_points,
     read_scannet_scene,
+    scannet_frame_ids,
     vertex_labels,
     write_benchmark_gt,
     write_label_tsv,
@@ -145,6 +147,52 @@ def test_load_options(tmp_path):
     assert read_scannet_scene(folder, max_frames=3).frame_ids == [0, 20, 40]
     bare = read_scannet_scene(folder, load_labels=False, load_mesh=False)
     assert bare.semantic is None and bare.points is None
+
+
+VIEW_FIELDS = ("rgb", "depth", "intrinsics", "cam_to_world", "semantic", "instance")
+POINT_FIELDS = ("points", "colors", "normals", "segments", "semantic_points", "instance_points")
+
+
+@pytest.mark.parametrize("options", [{}, {"image_size": (12, 16), "inpaint_depth": True}, {"frame_stride": 2}])
+def test_reading_some_frames_equals_selecting_them(tmp_path, options):
+    # a training sample reads only its frames: the same views as reading the whole scene
+    folder = write_dataset(tmp_path, make_scene(frame_ids=(0, 20, 40, 60)))
+    whole = read_scannet_scene(folder, **options)
+    assert scannet_frame_ids(folder, frame_stride=options.get("frame_stride", 1)) == whole.frame_ids
+    positions = [len(whole.frame_ids) - 1, 0, len(whole.frame_ids) - 1]  # any order, repeats
+    part = read_scannet_scene(folder, frames=[whole.frame_ids[v] for v in positions], **options)
+    expected = whole.select_views(positions)
+    assert part.frame_ids == expected.frame_ids and part.scene_id == expected.scene_id
+    for name in (*VIEW_FIELDS, *POINT_FIELDS):
+        assert torch.equal(getattr(part, name), getattr(expected, name)), name
+    points = read_scannet_points(folder)
+    for name in POINT_FIELDS:
+        assert torch.equal(points[name], getattr(whole, name)), name
+    no_mesh = tmp_path / "scene0009_00"
+    no_mesh.mkdir()
+    assert read_scannet_points(no_mesh) == {}
+
+
+def test_frames_option_errors(tmp_path):
+    folder = write_dataset(tmp_path, make_scene(frame_ids=(0, 20, 40)))
+    with pytest.raises(InputError, match=r"frames \[30\]: expected a non-empty list of the scene's frame "
+                                         r"numbers \(3 frames at stride 1, 0\.\.40\)"):
+        read_scannet_scene(folder, frames=[0, 30])
+    with pytest.raises(InputError, match=r"frames \[20\]: expected .*at stride 2"):
+        read_scannet_scene(folder, frames=[20], frame_stride=2)
+    for frames, extra in (([], {}), ([0], {"max_frames": 1})):
+        with pytest.raises(InputError, match="expected a non-empty list .* and no max_frames"):
+            read_scannet_scene(folder, frames=frames, **extra)
+    with pytest.raises(InputError, match="scene folder not found"):
+        scannet_frame_ids(tmp_path / "missing")
+    np.savetxt(folder / "pose" / "20.txt", np.full((4, 4), np.nan))
+    with pytest.warns(UserWarning, match="skipping 1 frames"):
+        assert scannet_frame_ids(folder) == [0, 40]
+    with pytest.raises(InputError, match=r"20\.txt: frame 20 has a non-finite pose"):
+        read_scannet_scene(folder, frames=[20])
+    np.savetxt(folder / "pose" / "40.txt", 2 * np.eye(4))
+    with pytest.raises(InputError, match=r"40\.txt: pose is not a rigid transform"):
+        read_scannet_scene(folder, frames=[0, 40])
 
 
 def test_analytic_unprojection(tmp_path):

@@ -185,3 +185,44 @@ def test_datasets_and_collate(tmp_path):
     batch_2d = collate([images[SampleKey(0, 1, 0)], images[SampleKey(1, 2, 0)]])
     assert batch_2d.mode == "2d" and batch_2d.inputs.rgb.shape == (2, 3, 32, 32)
     assert all(t.masks.shape[1:] == (32, 32) for t in batch_2d.targets)
+
+
+def test_samples_read_only_their_frames_and_equal_whole_scene_samples(tmp_path, monkeypatch):
+    # reference: the whole scene read, then the sample's views selected (what the loader did before)
+    from odinseg.data import scannet
+
+    root = write_dataset(tmp_path / "data", num_train=2, num_val=0, hw=(24, 32), num_views=8)
+    folders = list_scenes(root, "train")
+    config = DataConfig(root=str(root), num_frames=3, max_stride=2, cache_scenes=1)
+    augment = AugmentConfig(crop_size=32)
+    whole = [scannet.read_scannet_scene(folder) for folder in folders]
+    read_colours = []
+    original = scannet.read_color_image
+    monkeypatch.setattr(scannet, "read_color_image", lambda path: read_colours.append(path) or original(path))
+
+    scenes_3d = SceneDataset(folders, scannet20(), config, augment)
+    for key in (SampleKey(1, 42, 2), SampleKey(0, 7, 0), SampleKey(1, 3, 0)):
+        read_colours.clear()
+        sample = scenes_3d[key]
+        rng = np.random.default_rng(key.seed)
+        indices = drop_cameras(sample_frame_indices(8, 3, 2, rng), key.num_views, rng)
+        expected = augment_scene(whole[key.index].select_views(torch.from_numpy(indices)), augment, rng)
+        assert len(read_colours) == len(set(indices.tolist())) < 8  # only the sample's frames
+        assert sample.scene.frame_ids == expected.frame_ids and sample.scene.scene_id == expected.scene_id
+        for name in ("rgb", "depth", "intrinsics", "cam_to_world", "points", "segments", "instance_points"):
+            assert torch.equal(getattr(sample.scene, name), getattr(expected, name)), name
+        targets = instance_targets_3d(expected, scannet20())
+        assert torch.equal(sample.targets.point_instance, targets.point_instance)
+        assert torch.equal(sample.targets.classes, targets.classes)
+
+    images = ImageDataset(folders, scannet20(), config, augment)
+    for key in (SampleKey(0, 5, 0), SampleKey(1, 11, 0)):
+        read_colours.clear()
+        sample = images[key]
+        rng = np.random.default_rng(key.seed)
+        view = int(rng.integers(0, 8))
+        frame = augment_views(whole[key.index].select_views([view]), augment, rng)
+        assert len(read_colours) == 1 and torch.equal(sample.rgb, frame.rgb[0])
+        targets = instance_targets_2d(frame.instance[0], frame.semantic[0], scannet20())
+        assert torch.equal(sample.targets.masks, targets.masks) and torch.equal(sample.targets.classes,
+                                                                                targets.classes)

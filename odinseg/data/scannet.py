@@ -31,7 +31,7 @@ from __future__ import annotations
 import csv
 import json
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -452,34 +452,13 @@ def select_frames(frame_ids: list[int], poses: dict[int, np.ndarray], *, max_fra
     return kept
 
 
-def read_scannet_scene(
-    folder: str | Path,
-    *,
-    frame_stride: int = 1,
-    max_frames: int | None = None,
-    image_size: tuple[int, int] | None = None,
-    inpaint_depth: bool = False,
-    load_labels: bool = True,
-    load_mesh: bool = True,
-    label_tsv: str | Path | None = None,
-    depth_scale: float = 1000.0,
-    label_column: str = "nyu40id",
-) -> Scene:
-    """Read a ScanNet-layout scene folder (module docstring) into a Scene.
+def _scene_frames(folder: Path, frame_stride: int, max_frames: int | None,
+                  frames: Sequence[int] | None = None) -> tuple[dict, dict, list[int]]:
+    """(frame files by kind, poses, the frame numbers to read) of a scene folder, checked.
 
-    frame_stride / max_frames: take every ``frame_stride``-th frame (in frame-number order),
-    then at most ``max_frames`` of those with a finite pose. image_size: (H, W) of the output
-    views (default: the depth resolution). depth_scale: depth png units per metre.
-    load_labels: per-frame ``label-filt``/``instance-filt`` and vertex labels from
-    segs.json + aggregation.json, mapped through ``label_tsv`` (default: ``scannetv2-labels.
-    combined.tsv`` in the folder or its parent) to ``label_column`` (``nyu40id``; ``id`` for
-    ScanNet200). load_mesh: vertices (+ colours, normals, segments) as target points.
+    frames: these frame numbers (of every ``frame_stride``-th), in this order; only their poses
+    are read. None: every ``frame_stride``-th frame with a finite pose, at most ``max_frames``.
     """
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise InputError(f"{folder}: scene folder not found")
-    image_size = check_read_options(frame_stride, max_frames, image_size, depth_scale)
-    scene_id = scene_name(folder) if load_mesh else folder.name
     files = {name: _frame_files(folder / name, suffixes)
              for name, suffixes in (("color", COLOR_SUFFIXES), ("depth", (".png",)), ("pose", (".txt",)))}
     all_ids = set().union(*files.values())
@@ -492,27 +471,115 @@ def read_scannet_scene(
     if not all_ids:
         raise InputError(f"{folder / 'color'}: no frames (expected color/<i>.jpg, depth/<i>.png, pose/<i>.txt)")
     candidates = sorted(all_ids)[:: int(frame_stride)]
-    poses = {i: read_matrix(files["pose"][i]) for i in candidates}
-    frame_ids = select_frames(candidates, poses, max_frames=max_frames, source=str(folder))
-    for i in frame_ids:
+    if frames is None:
+        poses = {i: read_matrix(files["pose"][i]) for i in candidates}
+        frame_ids = select_frames(candidates, poses, max_frames=max_frames, source=str(folder))
+    else:
+        frame_ids = [int(i) for i in frames]
+        unknown = sorted(set(frame_ids) - set(candidates))
+        if unknown or not frame_ids or max_frames is not None:
+            raise InputError(f"{folder}: frames {unknown[:10] or list(frame_ids)[:10]}: expected a non-empty list "
+                             f"of the scene's frame numbers ({len(candidates)} frames at stride {frame_stride}, "
+                             f"{candidates[0]}..{candidates[-1]}) and no max_frames")
+        poses = {i: read_matrix(files["pose"][i]) for i in set(frame_ids)}
+        for i in frame_ids:
+            if not np.isfinite(poses[i]).all():
+                raise InputError(f"{files['pose'][i]}: frame {i} has a non-finite pose; expected one of the "
+                                 "frames with a camera pose (scannet_frame_ids lists them)")
+    for i in dict.fromkeys(frame_ids):
         check_rigid_pose(poses[i], files["pose"][i])
+    return files, poses, frame_ids
+
+
+def scannet_frame_ids(folder: str | Path, *, frame_stride: int = 1, max_frames: int | None = None) -> list[int]:
+    """The frame numbers :func:`read_scannet_scene` reads from ``folder`` with these options, in
+    order (only the poses are read; the same checks)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: scene folder not found")
+    check_read_options(frame_stride, max_frames, None, 1000.0)
+    return _scene_frames(folder, frame_stride, max_frames)[2]
+
+
+def read_scannet_points(folder: str | Path, *, load_labels: bool = True, label_tsv: str | Path | None = None,
+                        label_column: str = "nyu40id") -> dict[str, torch.Tensor | None]:
+    """The mesh of a ScanNet-layout scene as Scene point fields: ``points``, ``colors``,
+    ``normals``, ``segments`` and (load_labels, with an aggregation file) ``semantic_points`` /
+    ``instance_points`` mapped like :func:`read_scannet_scene`; {} without a mesh file."""
+    folder = Path(folder)
+    scene_id = scene_name(folder)
+    if not mesh_path(folder, scene_id).is_file():
+        return {}
+    has_vertex_labels = load_labels and aggregation_path(folder, scene_id).is_file()
+    raw_map = read_label_tsv(_find_label_tsv(folder, label_tsv), label_column) if has_vertex_labels else {}
+    xyz, rgb, normals = read_mesh(mesh_path(folder, scene_id))
+    fields: dict[str, torch.Tensor | None] = {
+        "points": torch.from_numpy(xyz), "colors": None if rgb is None else torch.from_numpy(rgb),
+        "normals": None if normals is None else torch.from_numpy(normals)}
+    if segs_path(folder, scene_id).is_file():
+        segments = read_segments(segs_path(folder, scene_id), len(xyz))
+        fields["segments"] = torch.from_numpy(segments)
+        if has_vertex_labels:
+            semantic, instance = vertex_labels(segments, aggregation_path(folder, scene_id), raw_map)
+            fields["semantic_points"] = torch.from_numpy(semantic)
+            fields["instance_points"] = torch.from_numpy(instance)
+    elif has_vertex_labels:
+        raise InputError(f"{segs_path(folder, scene_id)}: needed by {aggregation_path(folder, scene_id).name} "
+                         "but not found")
+    return fields
+
+
+def read_scannet_scene(
+    folder: str | Path,
+    *,
+    frame_stride: int = 1,
+    max_frames: int | None = None,
+    frames: Sequence[int] | None = None,
+    image_size: tuple[int, int] | None = None,
+    inpaint_depth: bool = False,
+    load_labels: bool = True,
+    load_mesh: bool = True,
+    label_tsv: str | Path | None = None,
+    depth_scale: float = 1000.0,
+    label_column: str = "nyu40id",
+) -> Scene:
+    """Read a ScanNet-layout scene folder (module docstring) into a Scene.
+
+    frame_stride / max_frames: take every ``frame_stride``-th frame (in frame-number order),
+    then at most ``max_frames`` of those with a finite pose. frames (instead of max_frames):
+    only these of those frame numbers, as views in this order (repeats allowed;
+    :func:`scannet_frame_ids` lists them): the same views as selecting them from the whole
+    scene, reading only their files. image_size: (H, W) of the output
+    views (default: the depth resolution). depth_scale: depth png units per metre.
+    load_labels: per-frame ``label-filt``/``instance-filt`` and vertex labels from
+    segs.json + aggregation.json, mapped through ``label_tsv`` (default: ``scannetv2-labels.
+    combined.tsv`` in the folder or its parent) to ``label_column`` (``nyu40id``; ``id`` for
+    ScanNet200). load_mesh: vertices (+ colours, normals, segments) as target points
+    (:func:`read_scannet_points`).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: scene folder not found")
+    image_size = check_read_options(frame_stride, max_frames, image_size, depth_scale)
+    scene_id = scene_name(folder) if load_mesh else folder.name
+    files, poses, frame_ids = _scene_frames(folder, frame_stride, max_frames, frames)
 
     intrinsics, intrinsics_at_depth = _read_frame_intrinsics(folder, frame_ids)
 
     label_dirs = {name: folder / sub for name, sub in (("semantic", "label-filt"), ("instance", "instance-filt"))
                   if load_labels and (folder / sub).is_dir()}
-    has_vertex_labels = load_labels and load_mesh and aggregation_path(folder, scene_id).is_file()
     id_map: dict[int, int] = {}
-    raw_map: dict[str, int] = {}
-    if "semantic" in label_dirs or has_vertex_labels:
-        tsv = _find_label_tsv(folder, label_tsv)
-        id_map = read_label_id_map(tsv, label_column)
-        raw_map = read_label_tsv(tsv, label_column)
+    if "semantic" in label_dirs:
+        id_map = read_label_id_map(_find_label_tsv(folder, label_tsv), label_column)
 
+    read: dict[int, dict] = {}  # frame number -> view (a repeated frame is read once)
     views = []
     color_hw = depth_hw = None
     unknown_ids: set[int] = set()
     for i in tqdm(frame_ids, desc=f"reading {folder.name}", unit="frame", disable=None, leave=False):
+        if i in read:
+            views.append(read[i])
+            continue
         color = read_color_image(files["color"][i])
         raw_depth = read_png16(files["depth"][i])
         color_hw = color_hw or color.shape[:2]
@@ -532,28 +599,14 @@ def read_scannet_scene(
                 unknown_ids.update(int(x) for x in values if x != 0 and x not in id_map)
                 label = np.array([id_map.get(int(x), 0) for x in values], dtype=np.int32)[inverse].reshape(label.shape)
             view[name] = label
+        read[i] = view
         views.append(view)
     if unknown_ids:
         warnings.warn(f"{folder / 'label-filt'}: label ids {sorted(unknown_ids)[:20]} are not in the label "
                       "tsv; those pixels are unlabelled (0)", stacklevel=2)
 
-    point_fields: dict = {}
-    if load_mesh and mesh_path(folder, scene_id).is_file():
-        xyz, rgb, normals = read_mesh(mesh_path(folder, scene_id))
-        point_fields = {"points": torch.from_numpy(xyz),
-                        "colors": None if rgb is None else torch.from_numpy(rgb),
-                        "normals": None if normals is None else torch.from_numpy(normals)}
-        if segs_path(folder, scene_id).is_file():
-            segments = read_segments(segs_path(folder, scene_id), len(xyz))
-            point_fields["segments"] = torch.from_numpy(segments)
-            if has_vertex_labels:
-                semantic, instance = vertex_labels(segments, aggregation_path(folder, scene_id), raw_map)
-                point_fields["semantic_points"] = torch.from_numpy(semantic)
-                point_fields["instance_points"] = torch.from_numpy(instance)
-        elif has_vertex_labels:
-            raise InputError(f"{segs_path(folder, scene_id)}: needed by {aggregation_path(folder, scene_id).name} "
-                             "but not found")
-
+    point_fields = read_scannet_points(folder, load_labels=load_labels, label_tsv=label_tsv,
+                                       label_column=label_column) if load_mesh else {}
     if not intrinsics_at_depth:
         intrinsics = resize_intrinsics(intrinsics, color_hw, depth_hw)
     return assemble_scene(views, intrinsics, image_size=image_size, inpaint_depth=inpaint_depth,

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -64,7 +65,7 @@ class DataConfig:
     inpaint_depth: bool = False
     use_segments: bool = True
     num_workers: int = 1
-    cache_scenes: int = 8  # scenes kept in memory per worker (0: read every time)
+    cache_scenes: int = 8  # 3D: scene meshes kept in memory per worker (0: read every time)
     prob_3d: float = 1.0  # joint 2D/3D training: P(3D batch) per step
     batch_size_2d: int = 16
     coco_train: str = ""  # COCO instances JSON of the 2D batches (empty: the training scenes' frames)
@@ -232,34 +233,10 @@ def instance_targets_2d(instance: torch.Tensor, semantic: torch.Tensor, classes:
                    masks=torch.stack(masks) if masks else torch.zeros(0, height, width, dtype=torch.bool))
 
 
-class _SceneCache:
-    """The scenes of a dataset, read on demand and kept in an LRU cache."""
-
-    def __init__(self, folders: list[Path], config: DataConfig, *, load_mesh: bool):
-        self.folders = folders
-        self.config = config
-        self.load_mesh = load_mesh
-        self._cache: collections.OrderedDict[int, Scene] = collections.OrderedDict()
-
-    def __call__(self, index: int) -> Scene:
-        if index in self._cache:
-            self._cache.move_to_end(index)
-            return self._cache[index]
-        from odinseg.data.scannet import read_scannet_scene
-
-        scene = read_scannet_scene(self.folders[index], frame_stride=self.config.frame_stride,
-                                   image_size=self.config.image_size,
-                                   inpaint_depth=self.config.inpaint_depth, load_mesh=self.load_mesh,
-                                   label_column=self.config.label_column)
-        if self.config.cache_scenes > 0:
-            self._cache[index] = scene
-            while len(self._cache) > self.config.cache_scenes:
-                self._cache.popitem(last=False)
-        return scene
-
-
 class _ScenesDataset:
-    """Scene folders read through a per-worker cache; items are scenes."""
+    """Scene folders; items are scenes. A sample reads only the frames it uses (a scene's frame
+    list is read once per worker, from its poses) and, for 3D, the scene's mesh through a
+    per-worker LRU cache of ``config.cache_scenes`` meshes."""
 
     load_mesh: bool
 
@@ -271,10 +248,48 @@ class _ScenesDataset:
         self.classes = classes
         self.config = config
         self.augment = augment
-        self.read = _SceneCache(folders, config, load_mesh=self.load_mesh)
+        self._frame_ids: dict[int, list[int]] = {}
+        self._points: collections.OrderedDict[int, dict] = collections.OrderedDict()
 
     def __len__(self) -> int:
         return len(self.folders)
+
+    def frame_ids(self, index: int) -> list[int]:
+        """Frame numbers of scene ``index`` (those :func:`read_scannet_scene` reads)."""
+        if index not in self._frame_ids:
+            from odinseg.data.scannet import scannet_frame_ids
+
+            self._frame_ids[index] = scannet_frame_ids(self.folders[index], frame_stride=self.config.frame_stride)
+        return self._frame_ids[index]
+
+    def points(self, index: int) -> dict:
+        """Mesh fields of scene ``index`` ({} without a mesh), cached."""
+        if index in self._points:
+            self._points.move_to_end(index)
+            return self._points[index]
+        from odinseg.data.scannet import read_scannet_points
+
+        fields = read_scannet_points(self.folders[index], label_column=self.config.label_column)
+        if self.config.cache_scenes > 0:
+            self._points[index] = fields
+            while len(self._points) > self.config.cache_scenes:
+                self._points.popitem(last=False)
+        return fields
+
+    def read(self, index: int, views: Sequence[int] | np.ndarray) -> Scene:
+        """Views ``views`` (positions in :meth:`frame_ids`, in that order) of scene ``index``:
+        the same Scene as reading the whole scene and selecting them."""
+        from odinseg.data.scannet import read_scannet_scene, scene_name
+
+        ids = self.frame_ids(index)
+        folder = self.folders[index]
+        scene = read_scannet_scene(folder, frame_stride=self.config.frame_stride,
+                                   frames=[ids[int(v)] for v in views], image_size=self.config.image_size,
+                                   inpaint_depth=self.config.inpaint_depth, load_mesh=False,
+                                   label_column=self.config.label_column)
+        if not self.load_mesh:
+            return scene
+        return dataclasses.replace(scene, scene_id=scene_name(folder), **self.points(index))
 
 
 class SceneDataset(_ScenesDataset):
@@ -284,13 +299,13 @@ class SceneDataset(_ScenesDataset):
 
     def __getitem__(self, key: SampleKey) -> Sample:
         rng = np.random.default_rng(key.seed)
-        scene = self.read(key.index)
-        if scene.points is None:
+        if "points" not in self.points(key.index):
             raise InputError(f"scene {self.folders[key.index]}: 3D training needs the mesh "
                              "(<scene>_vh_clean_2.ply with segments and aggregation)")
-        indices = sample_frame_indices(scene.num_views, self.config.num_frames, self.config.max_stride, rng)
+        num_views = len(self.frame_ids(key.index))
+        indices = sample_frame_indices(num_views, self.config.num_frames, self.config.max_stride, rng)
         indices = drop_cameras(indices, key.num_views, rng)
-        scene = augment_scene(scene.select_views(torch.from_numpy(indices)), self.augment, rng)
+        scene = augment_scene(self.read(key.index, indices), self.augment, rng)
         targets = instance_targets_3d(scene, self.classes)
         if not self.config.use_segments:
             scene = dataclasses.replace(scene, segments=None)
@@ -308,12 +323,12 @@ class ImageDataset(_ScenesDataset):
 
     def __getitem__(self, key: SampleKey) -> Sample:
         rng = np.random.default_rng(key.seed)
-        scene = self.read(key.index)
+        view = int(rng.integers(0, len(self.frame_ids(key.index))))
+        scene = self.read(key.index, [view])
         if scene.instance is None or scene.semantic is None:
             raise InputError(f"scene {self.folders[key.index]}: 2D training needs per-frame labels "
                              "(label-filt/ and instance-filt/)")
-        view = int(rng.integers(0, scene.num_views))
-        frame = augment_views(scene.select_views([view]), self.augment, rng)
+        frame = augment_views(scene, self.augment, rng)
         targets = instance_targets_2d(frame.instance[0], frame.semantic[0], self.classes)
         return Sample(targets=targets, seed=key.seed, scene_id=scene.scene_id, rgb=frame.rgb[0])
 
