@@ -47,6 +47,7 @@ DEFAULT_FIGURE = ROOT / "docs" / "convergence.png"
 # name -> (overrides on top of the base config, what it tests)
 VARIANTS: dict[str, tuple[tuple[str, ...], str]] = {
     "base": ((), "the recipe as shipped (lr 1e-4, P(3D) 0.3, 2 x 8 views, 128 crops)"),
+    "lr_3e-5": (("optim.lr=3e-5",), "learning rate x0.3"),
     "lr_3e-4": (("optim.lr=3e-4",), "learning rate x3"),
     "lr_1e-3": (("optim.lr=1e-3",), "learning rate x10"),
     "prob3d_0.6": (("data.prob_3d=0.6",), "twice the share of 3D steps"),
