@@ -132,10 +132,14 @@ def collect(args: argparse.Namespace, names: list[str]) -> dict:
 def table(results: dict) -> str:
     lines = ["| variant | steps | CPU min | 3D samples | 2D images | 3D AP50 | 3D mIoU | 2D AP50 |",
              "|---|---|---|---|---|---|---|---|"]
-    for name, entry in results.items():
-        if name.startswith("_"):
-            continue
-        last = entry["curve"][-1]
+    budget = results.get("_meta", {}).get("cpu_budget_s", 0)
+    curves = {name: entry["curve"] for name, entry in results.items() if not name.startswith("_")}
+    rows = []
+    if curves and next(iter(curves.values()))[0]["step"] == 0:  # every curve starts at --init
+        rows.append(("start (--init)", next(iter(curves.values()))[0]))
+    for name, points in curves.items():
+        rows.append((name + (" (stopped)" if points[-1]["cpu_s"] < 0.95 * budget else ""), points[-1]))
+    for name, last in rows:
         cells = [f"{100 * last[key]:.1f}" if isinstance(last.get(key), (int, float)) else "–"
                  for key in ("val/AP50", "val/mIoU", "val2d/AP50")]
         lines.append(f"| {name} | {last['step']} | {last['cpu_s'] / 60:.1f} | {last['samples_3d']} | "
