@@ -161,16 +161,21 @@ class SetCriterion:
         if len(targets) != batch_size or len(sample_seeds) != batch_size:
             raise InputError(f"targets/sample_seeds: expected {batch_size} (one per sample), "
                              f"got {len(targets)}/{len(sample_seeds)}")
-        layers = list(range(num_layers)) if cfg.deep_supervision else [num_layers - 1]
+        # supervised layers as a slice (a view): indexing with a list would copy, and its
+        # backward would allocate a zero gradient of the whole tensor per sample
+        layers = slice(0 if cfg.deep_supervision else num_layers - 1, num_layers)
         class_logits = class_logits[layers]
+        num_supervised = class_logits.shape[0]
         dtype = _loss_dtype(class_logits)
         class_logits = class_logits.to(dtype)
         is_3d = isinstance(output.mask_logits, (list, tuple))
+        if not is_3d:  # per-sample views whose backward is one stack, [L', Q, h, w] each
+            sample_logits = output.mask_logits[layers].to(dtype).unbind(1)
 
-        target_classes = torch.full((len(layers), batch_size, num_queries), self.num_classes,
+        target_classes = torch.full((num_supervised, batch_size, num_queries), self.num_classes,
                                     dtype=torch.int64, device=class_logits.device)
-        bce_sum = class_logits.new_zeros(len(layers))
-        dice_sum = class_logits.new_zeros(len(layers))
+        bce_sum = class_logits.new_zeros(num_supervised)
+        dice_sum = class_logits.new_zeros(num_supervised)
         num_masks = 0
         for b, (target, seed) in enumerate(zip(targets, sample_seeds)):
             generator = torch.Generator().manual_seed(int(seed))
@@ -181,7 +186,7 @@ class SetCriterion:
                                                   *(None if v is None else v[b] for v in voxels))
                 matches, bce, dice = self._masks_3d(class_logits[:, b], logits, classes, masks, generator)
             else:
-                logits = output.mask_logits[layers, b].to(dtype)  # [L', Q, h, w]
+                logits = sample_logits[b]  # [L', Q, h, w]
                 classes, masks = self._targets_2d(target, logits.shape[-2:])
                 matches, bce, dice = self._masks_2d(class_logits[:, b], logits, classes, masks, generator)
             bce_sum = bce_sum + bce
@@ -195,7 +200,7 @@ class SetCriterion:
         class_weights[-1] = cfg.no_object_weight
         # Weighted NLL summed per layer; normalised below by the (global) sum of weights.
         nll = F.cross_entropy(class_logits.flatten(0, 2), target_classes.flatten(), weight=class_weights,
-                              reduction="none").view(len(layers), -1).sum(-1)
+                              reduction="none").view(num_supervised, -1).sum(-1)
         weight_sum = class_weights[target_classes[-1]].sum().detach()
 
         stats = torch.stack([weight_sum.to(torch.float64).cpu(), torch.tensor(float(num_masks),
