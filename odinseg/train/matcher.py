@@ -14,9 +14,12 @@ import torch
 import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 
+from odinseg.errors import InputError
 
-def pairwise_sigmoid_bce(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-    """Mean binary cross-entropy of every (prediction, target) pair of masks.
+
+def pairwise_sigmoid_bce_reference(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Mean binary cross-entropy of every (prediction, target) pair of masks, term by term
+    (Mask2Former's formulation).
 
     logits: [..., Q, P] mask logits; targets: [..., G, P] in [0, 1]  ->  [..., Q, G]
     (mean over the P points of BCE(sigmoid(logit), target)).
@@ -28,6 +31,33 @@ def pairwise_sigmoid_bce(logits: torch.Tensor, targets: torch.Tensor) -> torch.T
         "...qp,...gp->...qg", neg, 1.0 - targets
     )
     return cost / max(num_points, 1)
+
+
+def pairwise_sigmoid_bce_fast(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """:func:`pairwise_sigmoid_bce_reference` with one softplus and one matrix product:
+    softplus(-x) = softplus(x) - x, so sum_p [t softplus(-x) + (1 - t) softplus(x)]
+    = sum_p softplus(x) - sum_p t x. Same shapes."""
+    num_points = logits.shape[-1]
+    cost = F.softplus(logits).sum(-1)[..., :, None] - torch.einsum("...qp,...gp->...qg", logits,
+                                                                    targets)
+    return cost / max(num_points, 1)
+
+
+# The one place that picks the implementation ("fast" is the default).
+PAIRWISE_BCE = {"fast": pairwise_sigmoid_bce_fast, "reference": pairwise_sigmoid_bce_reference}
+
+
+def pairwise_sigmoid_bce(logits: torch.Tensor, targets: torch.Tensor, *,
+                         impl: str = "fast") -> torch.Tensor:
+    """Mean binary cross-entropy of every (prediction, target) pair of masks.
+
+    logits: [..., Q, P] mask logits; targets: [..., G, P] in [0, 1]  ->  [..., Q, G]
+    (mean over the P points of BCE(sigmoid(logit), target)). ``impl``: "fast" | "reference"
+    (``PAIRWISE_BCE``).
+    """
+    if impl not in PAIRWISE_BCE:
+        raise InputError(f"impl: expected one of {sorted(PAIRWISE_BCE)}, got {impl!r}")
+    return PAIRWISE_BCE[impl](logits, targets)
 
 
 def pairwise_dice(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:

@@ -56,7 +56,10 @@ def importance_sample_coords(
     with torch.no_grad():
         candidates = uniform_coords((num_masks, num_candidates), generator, logits.device)
         values = point_sample(logits[:, None].detach(), candidates)[:, 0]  # [N, candidates]
-        index = torch.topk(-values.abs(), k=num_uncertain, dim=1).indices  # [N, uncertain]
+        # the smallest |logit| first-k set, unsorted (the loss does not depend on the order);
+        # the same comparisons as the largest of -|logit|, so ties resolve alike
+        index = torch.topk(values.abs(), k=num_uncertain, dim=1, largest=False,
+                           sorted=False).indices  # [N, uncertain]
         coords = torch.gather(candidates, 1, index[..., None].expand(-1, -1, 2))
         if num_random > 0:
             extra = uniform_coords((num_masks, num_random), generator, logits.device)
