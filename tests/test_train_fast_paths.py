@@ -1,6 +1,7 @@
 """Training's fast paths against their references: the weighted gather of the IDW transfer,
 kNN without the exactness pass (fast_knn, KD-trees reused), the gathered kNN attention, the
-channels-last stride-4 row convs, and a whole training step (loss and every gradient)."""
+channels-last stride-4 row convs, the matcher's pairwise BCE, the unsorted top-k of importance
+sampling, and whole 3D and 2D training steps (loss and every gradient)."""
 
 from __future__ import annotations
 
@@ -15,12 +16,18 @@ from odinseg.geometry.interpolate import (
     weighted_gather,
     weighted_gather_reference,
 )
-from odinseg.model.batch import SceneBatch
+from odinseg.model.batch import ImageBatch, SceneBatch
 from odinseg.model.fusion import KNN_ATTENTION, knn_attention_reference
 from odinseg.model.odin import ODIN, _row_image
 from odinseg.model.pixel_decoder import PixelDecoder, PixelDecoderConfig
 from odinseg.model.presets import odin_tiny
 from odinseg.train.criterion import LossConfig, SetCriterion, Targets
+from odinseg.train.matcher import (
+    PAIRWISE_BCE,
+    pairwise_sigmoid_bce,
+    pairwise_sigmoid_bce_reference,
+)
+from odinseg.train.sampling import importance_sample_coords, point_sample, uniform_coords
 
 
 def test_weighted_gather_matches_reference_with_gradients():
@@ -124,6 +131,44 @@ def test_row_image_convolutions_match_the_column_layout():
         torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5)
 
 
+def test_pairwise_bce_fast_matches_reference():
+    """One softplus and one product equal the two-softplus formulation (float64) at the
+    recipe's matching size (7 layers x 50 queries x 3136 points), with saturated logits
+    (+-40, where a cancellation would show), soft (bilinear) and hard targets, no target."""
+    gen = torch.Generator().manual_seed(6)
+    logits = torch.randn(7, 50, 3136, generator=gen, dtype=torch.float64) * 4
+    logits[:, :5] = torch.where(logits[:, :5] > 0, 40.0, -40.0)
+    targets = torch.rand(7, 6, 3136, generator=gen, dtype=torch.float64)
+    targets[:, :3] = targets[:, :3].round()
+    fast = pairwise_sigmoid_bce(logits, targets)
+    reference = pairwise_sigmoid_bce(logits, targets, impl="reference")
+    assert fast.shape == (7, 50, 6)
+    torch.testing.assert_close(fast, reference, rtol=1e-12, atol=1e-12)
+    assert pairwise_sigmoid_bce(logits, targets[:, :0]).shape == (7, 50, 0)
+    assert set(PAIRWISE_BCE) == {"fast", "reference"}
+
+
+def test_importance_sampling_takes_the_sorted_top_k_set_with_ties():
+    """The unsorted smallest-|logit| top-k picks the very candidates of the sorted top-k of
+    -|logit| (what the code computed before), ties included: 35 masks of 32x32 logits that are
+    piecewise constant in {-1, 0, 1} (so many candidates share the k-th value exactly), 9408
+    candidates, 2352 uncertain points (the recipe's sizes)."""
+    blocks = torch.randint(-1, 2, (35, 8, 8), generator=torch.Generator().manual_seed(7))
+    logits = blocks.repeat_interleave(4, 1).repeat_interleave(4, 2).double()
+    coords = importance_sample_coords(logits, 3136, 3.0, 0.75, torch.Generator().manual_seed(8))
+    gen = torch.Generator().manual_seed(8)
+    candidates = uniform_coords((35, 9408), gen)
+    values = point_sample(logits[:, None], candidates)[:, 0].abs()
+    index = torch.topk(-values, k=2352, dim=1).indices
+    kth = values.gather(1, index).max(1, keepdim=True).values
+    tied = (values == kth).sum(1) > (values.gather(1, index) == kth).sum(1)  # k-th value shared
+    assert int(tied.sum()) >= 10  # with candidates left out
+    expected = torch.gather(candidates, 1, index[..., None].expand(-1, -1, 2))
+    for n in range(35):  # the same set of candidates, in some order
+        assert sorted(map(tuple, coords[n, :2352].tolist())) == sorted(map(tuple, expected[n].tolist()))
+    assert torch.equal(coords[:, 2352:], uniform_coords((35, 784), gen))
+
+
 def _tiny_model() -> ODIN:
     config = odin_tiny(num_classes=5, dim=32)
     config.pixel_decoder.num_layers = 1
@@ -168,9 +213,34 @@ def _step(fast: bool, dtype: torch.dtype = torch.float32) -> tuple[float, dict[s
     return float(loss.detach()), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
 
 
+def _image_batch() -> tuple[ImageBatch, list[Targets]]:
+    """Four 64x96 images with two to four random-rectangle instances each (one image none)."""
+    gen = torch.Generator().manual_seed(9)
+    rgb = torch.randint(0, 256, (4, 3, 64, 96), dtype=torch.uint8, generator=gen)
+    targets = []
+    for count in (3, 2, 0, 4):
+        masks = torch.zeros(count, 64, 96, dtype=torch.bool)
+        for g in range(count):
+            top, left = (int(v) for v in torch.randint(0, 40, (2,), generator=gen))
+            masks[g, top:top + 20 + 4 * g, left:left + 30] = True
+        targets.append(Targets(classes=torch.randint(0, 5, (count,), generator=gen), masks=masks))
+    return ImageBatch(rgb), targets
+
+
+def _step_2d(dtype: torch.dtype = torch.float64) -> tuple[float, dict[str, torch.Tensor]]:
+    model = _tiny_model().to(dtype)
+    batch, targets = _image_batch()
+    criterion = SetCriterion(LossConfig(num_points=500), 5)
+    torch.manual_seed(1)
+    loss = criterion(model(batch), targets, [21, 22, 23, 24]).loss
+    loss.backward()
+    return float(loss.detach()), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+
 def _use_references(monkeypatch) -> None:
     monkeypatch.setitem(WEIGHTED_GATHER, "fast", weighted_gather_reference)
     monkeypatch.setitem(KNN_ATTENTION, "gathered", knn_attention_reference)
+    monkeypatch.setitem(PAIRWISE_BCE, "fast", pairwise_sigmoid_bce_reference)
 
 
 def test_training_step_fast_paths_compute_the_references_mathematics(monkeypatch):
@@ -210,3 +280,17 @@ def test_fast_knn_alone_leaves_a_training_step_unchanged():
     loss_exact, grads_exact = _step(False)
     assert loss_fast == loss_exact
     assert all(torch.equal(grads_fast[name], grad) for name, grad in grads_exact.items())
+
+
+def test_2d_training_step_fast_paths_compute_the_references_mathematics(monkeypatch):
+    """A whole 2D training step (point-sampled losses, matching on sampled points, deep
+    supervision) in float64: loss and every gradient with the fast paths equal those of the
+    references to 1e-10 of the largest gradient entry."""
+    loss_fast, grads_fast = _step_2d()
+    _use_references(monkeypatch)
+    loss_ref, grads_ref = _step_2d()
+    assert loss_fast == pytest.approx(loss_ref, rel=1e-12)
+    assert grads_fast.keys() == grads_ref.keys() and len(grads_ref) > 50
+    largest = max(float(grad.abs().max()) for grad in grads_ref.values())
+    for name, grad in grads_ref.items():
+        torch.testing.assert_close(grads_fast[name], grad, rtol=1e-10, atol=1e-10 * largest, msg=name)
