@@ -5,6 +5,7 @@ sampling, and whole 3D and 2D training steps (loss and every gradient)."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import pytest
@@ -26,6 +27,13 @@ from odinseg.train.matcher import (
     PAIRWISE_BCE,
     pairwise_sigmoid_bce,
     pairwise_sigmoid_bce_reference,
+)
+from odinseg.train.optim import (
+    ADAMW_IMPLEMENTATIONS,
+    OptimConfig,
+    build_optimizer,
+    load_optimizer_state,
+    set_learning_rate,
 )
 from odinseg.train.sampling import importance_sample_coords, point_sample, uniform_coords
 
@@ -294,3 +302,31 @@ def test_2d_training_step_fast_paths_compute_the_references_mathematics(monkeypa
     largest = max(float(grad.abs().max()) for grad in grads_ref.values())
     for name, grad in grads_ref.items():
         torch.testing.assert_close(grads_fast[name], grad, rtol=1e-10, atol=1e-10 * largest, msg=name)
+
+
+def test_fused_adamw_matches_the_reference_loop():
+    """The fused AdamW makes the reference's updates (float64, 1e-12): ODIN's parameter groups
+    (backbone lr x0.1, no decay on norms / embeddings), a learning-rate drop, a step where the
+    3D layers get no gradient (a 2D step); a reference optimiser state (an older checkpoint)
+    loads into the fused one and continues alike."""
+    config = OptimConfig(lr=1e-3, warmup_steps=0, lr_drops=(3,))
+    models = {impl: _tiny_model().double() for impl in ("fused", "reference")}
+    optimizers = {impl: build_optimizer(model, config, impl=impl) for impl, model in models.items()}
+    gen = torch.Generator().manual_seed(10)
+    for step in range(6):
+        grads = [torch.randn(p.shape, generator=gen, dtype=torch.float64)
+                 for p in models["reference"].parameters()]
+        for impl, model in models.items():
+            for (name, param), grad in zip(model.named_parameters(), grads):
+                param.grad = None if step == 2 and "fusion" in name else grad.clone()
+            set_learning_rate(optimizers[impl], step, config)
+            optimizers[impl].step()
+        if step == 3:  # resume the fused run from the reference's state
+            models["fused"].load_state_dict(models["reference"].state_dict())
+            # a copy, as from a file (a loaded state shares the tensors it was given)
+            load_optimizer_state(optimizers["fused"], copy.deepcopy(optimizers["reference"].state_dict()))
+            assert all(group["fused"] for group in optimizers["fused"].param_groups)
+    for (name, fused), reference in zip(models["fused"].named_parameters(), models["reference"].parameters()):
+        torch.testing.assert_close(fused, reference, rtol=1e-12, atol=1e-15, msg=name)
+    assert set(ADAMW_IMPLEMENTATIONS) == {"fused", "reference"}
+    assert optimizers["fused"].defaults["fused"] and not optimizers["reference"].defaults["fused"]

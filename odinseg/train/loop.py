@@ -61,7 +61,7 @@ from odinseg.train.distributed import (
     wrap_model,
 )
 from odinseg.train.experiment import ExperimentConfig, build_model_config, resolved
-from odinseg.train.optim import build_optimizer, lr_factor, set_learning_rate
+from odinseg.train.optim import build_optimizer, load_optimizer_state, lr_factor, set_learning_rate
 from odinseg.train.validation import scene_frames_as_coco, validate, validate_2d
 
 log = logging.getLogger("odinseg.train")
@@ -388,7 +388,7 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
         ckpt.check_model_state(checkpoint, loaded.model_state, model)
         model.load_state_dict(loaded.model_state)
         try:
-            optimizer.load_state_dict(loaded.tensors["optimizer"])
+            load_optimizer_state(optimizer, loaded.tensors["optimizer"])
         except (ValueError, KeyError) as error:
             raise InputError(f"checkpoint {checkpoint}: optimizer state does not fit this model ({error})") from None
         if loaded.state.get("scaler"):

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from odinseg.errors import InputError
+
 # Parameters with these names are embeddings (no weight decay) even when not in nn.Embedding.
 EMBEDDING_NAMES = ("relative_position_bias_table", "absolute_pos_embed", "pos_embed", "level_embed",
                    "query_embed", "query_feat", "token_embed")
@@ -73,9 +75,29 @@ def parameter_groups(model: nn.Module, config: OptimConfig) -> list[dict]:
     return [groups[key] for key in sorted(groups)]
 
 
-def build_optimizer(model: nn.Module, config: OptimConfig) -> torch.optim.AdamW:
+# The one place that picks the AdamW implementation: "fused" (one kernel over all tensors of a
+# group; several times faster on CPU, the same update up to float rounding) is the default,
+# "reference" is PyTorch's per-tensor loop.
+ADAMW_IMPLEMENTATIONS = {"fused": {"fused": True, "foreach": False},
+                         "reference": {"fused": False, "foreach": False}}
+
+
+def build_optimizer(model: nn.Module, config: OptimConfig, *, impl: str = "fused") -> torch.optim.AdamW:
+    """AdamW over :func:`parameter_groups`; ``impl``: "fused" | "reference"
+    (``ADAMW_IMPLEMENTATIONS``)."""
+    if impl not in ADAMW_IMPLEMENTATIONS:
+        raise InputError(f"impl: expected one of {sorted(ADAMW_IMPLEMENTATIONS)}, got {impl!r}")
     return torch.optim.AdamW(parameter_groups(model, config), lr=config.lr, betas=config.betas,
-                             eps=config.eps)
+                             eps=config.eps, **ADAMW_IMPLEMENTATIONS[impl])
+
+
+def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict) -> None:
+    """``optimizer.load_state_dict(state)`` keeping the optimiser's own implementation flags
+    (a saved state carries those of the code that wrote it, e.g. an unfused AdamW's)."""
+    flags = {key: optimizer.defaults[key] for key in ("fused", "foreach") if key in optimizer.defaults}
+    optimizer.load_state_dict(state)
+    for group in optimizer.param_groups:
+        group.update(flags)
 
 
 def lr_factor(step: int, config: OptimConfig) -> float:
