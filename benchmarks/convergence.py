@@ -111,16 +111,29 @@ def curve(run: Path) -> list[dict]:
 
 def hardware() -> dict:
     return {"machine": platform.machine(), "processor": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(), "python": platform.python_version(),
-            "load_average": [round(x, 2) for x in os.getloadavg()]}
+            "cpus": os.cpu_count(), "python": platform.python_version()}
+
+
+def describe_data(folder: Path | None) -> dict | None:
+    """Seed and split sizes of an ``odinseg synth`` folder (what the runs trained and validated on)."""
+    if folder is None or not (folder / "splits").is_dir():
+        return None
+    synth = json.loads((folder / "synth.json").read_text()) if (folder / "synth.json").is_file() else {}
+    splits = {path.stem: len(path.read_text().split()) for path in sorted((folder / "splits").glob("*.txt"))}
+    return {"seed": synth.get("seed"), "height": synth.get("config", {}).get("height"),
+            "width": synth.get("config", {}).get("width"), "frames": synth.get("config", {}).get("num_frames"),
+            "scenes_per_split": splits}
 
 
 def collect(args: argparse.Namespace, names: list[str]) -> dict:
     out = Path(args.out)
     start = curve(out / INIT_RUN)
-    results: dict = {"_meta": {"command": " ".join(sys.argv), "config": str(args.config), "init": str(args.init),
-                               "data": str(args.data), "extra_data": str(args.extra_data), "cpu_budget_s": args.cpu_budget, "val_every": args.val_every,
-                               "shared_overrides": list(args.set), "hardware": hardware()}}
+    meta = {"command": " ".join(sys.argv[1:]), "config": str(Path(args.config).resolve().relative_to(ROOT)),
+            "data": describe_data(args.data), "extra_data": describe_data(args.extra_data),
+            "cpu_budget_s": args.cpu_budget, "val_every": args.val_every,
+            "shared_overrides": [o.replace(f"{ROOT}/", "") for o in shared_overrides(args)],
+            "hardware": hardware()}
+    results: dict = {"_meta": meta}
     for name in names:
         points = curve(out / name)
         if points:
