@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import itertools
 import json
 import logging
@@ -16,22 +15,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _benchmark_scripts import ROOT, load_benchmark
 
 from odinseg.errors import InputError
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks" / "ablations.py"
 
-
-def _load_harness():
-    spec = importlib.util.spec_from_file_location("odinseg_ablations", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-ab = _load_harness()
+ab = load_benchmark("ablations")
 
 # A grid small enough for a test: tiny rooms at 60x80, 6 frames, a reduced odin_tiny.
 TINY = ["--seeds", "0", "--train-scenes", "2", "--test-scenes", "2", "--frames", "6",

@@ -2,28 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
+from _benchmark_scripts import load_benchmark
 
 from odinseg.train.experiment import load_experiment
 
-ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "benchmarks" / "convergence.py"
-
-
-def _load_script():
-    spec = importlib.util.spec_from_file_location("odinseg_convergence", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-cv = _load_script()
+cv = load_benchmark("convergence")
 
 
 def _args(tmp_path, *extra):
