@@ -72,10 +72,10 @@ def batch_seconds(make, batches: list) -> float:
 
 def measure(data: Path, batches: int) -> dict:
     config = load_experiment(RECIPE, [f"data.root={data}"])
-    height, width = read_scannet_scene(list_scenes(data, "train")[0], max_frames=1, load_mesh=False).depth.shape[1:]
+    folders = list_scenes(data, "train")
+    height, width = read_scannet_scene(folders[0], max_frames=1, load_mesh=False).depth.shape[1:]
     config.data.image_size = (height, width)
     classes = class_list(config.data.classes)
-    folders = list_scenes(data, "train")
     rows = {}
     for mode, dataset_type, size in (("3d", SceneDataset, config.data.batch_size),
                                      ("2d", ImageDataset, config.data.batch_size_2d)):

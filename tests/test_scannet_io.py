@@ -237,6 +237,8 @@ def test_color_larger_than_depth_is_resized_and_k_scaled(tmp_path):
     assert back.height == H and back.width == W
     assert torch.equal(back.rgb, scene.rgb)
     np.testing.assert_allclose(back.intrinsics[0].numpy(), K, atol=1e-5)
+    part = read_scannet_scene(folder, frames=[40, 0])  # some frames: the same resize and K
+    assert torch.equal(part.rgb, scene.rgb[[2, 0]]) and torch.equal(part.intrinsics, back.intrinsics[[2, 0]])
     # With intrinsic_depth.txt present, it is the K (the depth camera's own).
     K_depth = np.eye(4)
     K_depth[:3, :3] = [[9.0, 0, 3.0], [0, 9.0, 2.0], [0, 0, 1]]

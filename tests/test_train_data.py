@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import colorsys
+import dataclasses
 import math
 
 import numpy as np
@@ -214,6 +215,14 @@ def test_samples_read_only_their_frames_and_equal_whole_scene_samples(tmp_path, 
         targets = instance_targets_3d(expected, scannet20())
         assert torch.equal(sample.targets.point_instance, targets.point_instance)
         assert torch.equal(sample.targets.classes, targets.classes)
+
+    meshes = []
+    original_mesh = scannet.read_mesh
+    monkeypatch.setattr(scannet, "read_mesh", lambda path: meshes.append(path) or original_mesh(path))
+    uncached = SceneDataset(folders, scannet20(), dataclasses.replace(config, cache_scenes=0), augment)
+    uncached[SampleKey(1, 42, 2)]
+    uncached[SampleKey(1, 42, 2)]
+    assert len(meshes) == 2  # no cache: the mesh is read once per sample
 
     images = ImageDataset(folders, scannet20(), config, augment)
     for key in (SampleKey(0, 5, 0), SampleKey(1, 11, 0)):

@@ -238,8 +238,6 @@ class _ScenesDataset:
     list is read once per worker, from its poses) and, for 3D, the scene's mesh through a
     per-worker LRU cache of ``config.cache_scenes`` meshes."""
 
-    load_mesh: bool
-
     def __init__(self, folders: list[Path], classes: ClassList, config: DataConfig,
                  augment: AugmentConfig):
         if not folders:
@@ -276,9 +274,10 @@ class _ScenesDataset:
                 self._points.popitem(last=False)
         return fields
 
-    def read(self, index: int, views: Sequence[int] | np.ndarray) -> Scene:
-        """Views ``views`` (positions in :meth:`frame_ids`, in that order) of scene ``index``:
-        the same Scene as reading the whole scene and selecting them."""
+    def read(self, index: int, views: Sequence[int] | np.ndarray, points: dict | None = None) -> Scene:
+        """Views ``views`` (positions in :meth:`frame_ids`, in that order) of scene ``index``,
+        with the mesh fields ``points`` (:meth:`points`) when given: the same Scene as reading the
+        whole scene and selecting them."""
         from odinseg.data.scannet import read_scannet_scene, scene_name
 
         ids = self.frame_ids(index)
@@ -287,25 +286,24 @@ class _ScenesDataset:
                                    frames=[ids[int(v)] for v in views], image_size=self.config.image_size,
                                    inpaint_depth=self.config.inpaint_depth, load_mesh=False,
                                    label_column=self.config.label_column)
-        if not self.load_mesh:
+        if points is None:
             return scene
-        return dataclasses.replace(scene, scene_id=scene_name(folder), **self.points(index))
+        return dataclasses.replace(scene, scene_id=scene_name(folder), **points)
 
 
 class SceneDataset(_ScenesDataset):
     """3D training samples; indexed by :class:`SampleKey` (see the module docstring)."""
 
-    load_mesh = True
-
     def __getitem__(self, key: SampleKey) -> Sample:
         rng = np.random.default_rng(key.seed)
-        if "points" not in self.points(key.index):
+        points = self.points(key.index)
+        if "points" not in points:
             raise InputError(f"scene {self.folders[key.index]}: 3D training needs the mesh "
                              "(<scene>_vh_clean_2.ply with segments and aggregation)")
         num_views = len(self.frame_ids(key.index))
         indices = sample_frame_indices(num_views, self.config.num_frames, self.config.max_stride, rng)
         indices = drop_cameras(indices, key.num_views, rng)
-        scene = augment_scene(self.read(key.index, indices), self.augment, rng)
+        scene = augment_scene(self.read(key.index, indices, points), self.augment, rng)
         targets = instance_targets_3d(scene, self.classes)
         if not self.config.use_segments:
             scene = dataclasses.replace(scene, segments=None)
@@ -318,8 +316,6 @@ class ImageDataset(_ScenesDataset):
     Items are scenes; each sample takes a random frame of its scene (so an epoch sees every
     scene once, whatever its length).
     """
-
-    load_mesh = False
 
     def __getitem__(self, key: SampleKey) -> Sample:
         rng = np.random.default_rng(key.seed)

@@ -448,12 +448,10 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
         if loop.validate and validate_2d_run else None
 
     loaders: dict[str, Any] = {}
-    # items per global batch: 3D scene samples / 2D images
-    per_batch = {"3d": cfg.data.batch_size * context.world_size, "2d": cfg.data.batch_size_2d * context.world_size}
+    batch_sizes = {"3d": cfg.data.batch_size, "2d": cfg.data.batch_size_2d}  # per rank: scenes / images
     for mode, dataset in datasets.items():
-        batch_size = cfg.data.batch_size if mode == "3d" else cfg.data.batch_size_2d
         camera_drop = (cfg.data.camera_drop_prob, cfg.data.num_frames) if mode == "3d" else (0.0, 0)
-        sampler = GlobalBatchSampler(len(dataset), batch_size,
+        sampler = GlobalBatchSampler(len(dataset), batch_sizes[mode],
                                      seed=derive_seed(loop.seed, _SAMPLER_3D if mode == "3d" else _SAMPLER_2D),
                                      rank=context.rank, world_size=context.world_size, start=consumed[mode],
                                      camera_drop=camera_drop)
@@ -499,6 +497,7 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
     last_checkpoint = checkpoint
     last_val: dict[str, float] = {}
     window_start, window_samples = time.perf_counter(), 0
+
     def out_of_time() -> bool:
         spent = clock.spent(loop.max_seconds, loop.budget_clock)
         if context.distributed and loop.max_seconds > 0:  # every rank stops at the same step
@@ -547,7 +546,8 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
             elapsed = max(time.perf_counter() - window_start, 1e-9)
             record = {"step": step, "mode": mode, "lr": lr, "grad_norm": float(grad_norm), **terms,
                       "samples_per_s": window_samples / elapsed, **clock.record(),
-                      "samples": {mode: count * per_batch[mode] for mode, count in consumed.items()}}
+                      "samples": {mode: count * batch_sizes[mode] * context.world_size
+                                  for mode, count in consumed.items()}}
             if device.type == "cuda":
                 record["max_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
             metrics.write(record)
