@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
+import time
 import warnings
 from pathlib import Path
 
@@ -291,6 +293,43 @@ def test_non_finite_poses_are_skipped(tmp_path):
         np.savetxt(folder / "pose" / f"{frame}.txt", np.full((4, 4), -np.inf))
     with pytest.warns(UserWarning), pytest.raises(InputError, match="no frame with a finite camera pose"):
         read_scannet_scene(folder)
+
+
+def test_frame_listing_is_reused_until_the_folder_changes(tmp_path, monkeypatch):
+    folder = write_dataset(tmp_path, make_scene(frame_ids=(0, 20, 40)))
+    frame_dirs = [folder / sub for sub in ("color", "depth", "pose")]
+    listed = []
+    real_listdir = os.listdir
+    def listdir(path):  # the frame folders' listings; intrinsic/ and the mesh lookup list too
+        if Path(path) in frame_dirs:
+            listed.append(Path(path))
+        return real_listdir(path)
+
+    monkeypatch.setattr(os, "listdir", listdir)
+    an_hour_ago = time.time() - 3600
+    for directory in frame_dirs:
+        os.utime(directory, (an_hour_ago, an_hour_ago))
+    first = read_scannet_scene(folder, frames=[20])
+    assert sorted(listed) == sorted(frame_dirs)
+    listed.clear()
+    again = read_scannet_scene(folder, frames=[20])
+    assert listed == [] and torch.equal(again.depth, first.depth)
+    assert scannet_frame_ids(folder) == [0, 20, 40] and listed == []
+    # a new frame changes the folders' mtimes: listed again, and seen
+    for sub, name in (("color", "{}.png"), ("depth", "{}.png"), ("pose", "{}.txt")):
+        shutil.copy(folder / sub / name.format(40), folder / sub / name.format(60))
+    assert scannet_frame_ids(folder) == [0, 20, 40, 60]
+    assert sorted(listed) == sorted(frame_dirs)
+    # changed just now: a listing this fresh is not kept, as a coarse clock could hide a change
+    listed.clear()
+    (folder / "pose" / "60.txt").unlink()
+    with pytest.raises(InputError, match=r"mismatched frame counts \(color/ 4, depth/ 4, pose/ 3\)"):
+        scannet_frame_ids(folder)
+    shutil.copy(folder / "pose" / "40.txt", folder / "pose" / "60.txt")
+    listed.clear()
+    scannet_frame_ids(folder)
+    scannet_frame_ids(folder)
+    assert len(listed) == 6
 
 
 # ----------------------------------------------------------------------------- labels as ScanNet

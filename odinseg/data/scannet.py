@@ -30,7 +30,10 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import time
 import warnings
+from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -121,18 +124,42 @@ def read_intrinsics_file(path: Path) -> np.ndarray:
     return K
 
 
+# Frame listings of folders, reused while a folder's mtime is unchanged: a training sample reads
+# a few frames of a scene, and listing its frame folders again would cost more than reading them.
+_LISTINGS: OrderedDict[tuple[Path, tuple[str, ...]], tuple[int, dict[int, Path]]] = OrderedDict()
+_MAX_LISTINGS = 256
+# a listing taken this soon after the folder's last change is not kept: a coarse file-system
+# clock could give a change made right after the listing the same mtime (git's "racy" entries)
+_RACY_NS = 2_000_000_000
+
+
 def _frame_files(directory: Path, suffixes: tuple[str, ...]) -> dict[int, Path]:
     """{frame number: file} for files named ``<int><suffix>`` in ``directory``."""
-    if not directory.is_dir():
+    try:
+        mtime_ns = os.stat(directory).st_mtime_ns
+    except OSError:
+        mtime_ns = None
+    if mtime_ns is None or not directory.is_dir():
         raise InputError(f"{directory}: folder not found")
+    key = (directory, suffixes)
+    cached = _LISTINGS.get(key)
+    if cached is not None and cached[0] == mtime_ns:
+        _LISTINGS.move_to_end(key)
+        return dict(cached[1])
+    listed_ns = time.time_ns()
     files: dict[int, Path] = {}
-    for path in directory.iterdir():
-        if path.suffix.lower() not in suffixes or not path.stem.isdigit():
+    for name in os.listdir(directory):  # names as strings: pathlib per entry costs more
+        stem, suffix = os.path.splitext(name)
+        if suffix.lower() not in suffixes or not stem.isdigit():
             continue
-        index = int(path.stem)
+        index = int(stem)
         if index in files:
-            raise InputError(f"{directory}: frame {index} appears twice ({files[index].name}, {path.name})")
-        files[index] = path
+            raise InputError(f"{directory}: frame {index} appears twice ({files[index].name}, {name})")
+        files[index] = directory / name
+    if listed_ns - mtime_ns > _RACY_NS:
+        _LISTINGS[key] = (mtime_ns, dict(files))
+        while len(_LISTINGS) > _MAX_LISTINGS:
+            _LISTINGS.popitem(last=False)
     return files
 
 
