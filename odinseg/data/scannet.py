@@ -31,6 +31,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import stat
 import time
 import warnings
 from collections import OrderedDict
@@ -127,7 +128,7 @@ def read_intrinsics_file(path: Path) -> np.ndarray:
 # Frame listings of folders, reused while a folder's mtime is unchanged: a training sample reads
 # a few frames of a scene, and listing its frame folders again would cost more than reading them.
 _LISTINGS: OrderedDict[tuple[Path, tuple[str, ...]], tuple[int, dict[int, Path]]] = OrderedDict()
-_MAX_LISTINGS = 256
+_MAX_LISTED_FILES = 100_000  # about 25 MB per process, the oldest listings go first
 # a listing taken this soon after the folder's last change is not kept: a coarse file-system
 # clock could give a change made right after the listing the same mtime (git's "racy" entries)
 _RACY_NS = 2_000_000_000
@@ -136,11 +137,12 @@ _RACY_NS = 2_000_000_000
 def _frame_files(directory: Path, suffixes: tuple[str, ...]) -> dict[int, Path]:
     """{frame number: file} for files named ``<int><suffix>`` in ``directory``."""
     try:
-        mtime_ns = os.stat(directory).st_mtime_ns
+        status = os.stat(directory)
     except OSError:
-        mtime_ns = None
-    if mtime_ns is None or not directory.is_dir():
+        status = None
+    if status is None or not stat.S_ISDIR(status.st_mode):
         raise InputError(f"{directory}: folder not found")
+    mtime_ns = status.st_mtime_ns
     key = (directory, suffixes)
     cached = _LISTINGS.get(key)
     if cached is not None and cached[0] == mtime_ns:
@@ -158,7 +160,7 @@ def _frame_files(directory: Path, suffixes: tuple[str, ...]) -> dict[int, Path]:
         files[index] = directory / name
     if listed_ns - mtime_ns > _RACY_NS:
         _LISTINGS[key] = (mtime_ns, dict(files))
-        while len(_LISTINGS) > _MAX_LISTINGS:
+        while sum(len(listing) for _, listing in _LISTINGS.values()) > _MAX_LISTED_FILES:
             _LISTINGS.popitem(last=False)
     return files
 
