@@ -34,3 +34,4 @@ class_head:
   text_encoder: {path: '', max_tokens: 256}
   class_names: []
 token_mode: valid
+only_2d: false
