@@ -19,6 +19,7 @@ from odinseg.data.classes import (
     matterport3d_to_nyu40,
     s3dis,
 )
+from odinseg.errors import InputError
 from odinseg.evaluation import get_benchmark
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*non-finite poses:UserWarning")
@@ -54,7 +55,6 @@ def test_each_class_list_has_its_benchmark_for_training_and_validation():
 
 
 def test_odin_class_rows_of_the_identity_heads():
-    from odinseg.errors import InputError
     from odinseg.model.convert import odin_class_rows
 
     assert odin_class_rows(s3dis().ids, "s3dis") == list(range(13))
@@ -211,3 +211,16 @@ def test_coco_mode_scores_equal_odinseg_eval_on_its_results(tmp_path):
     assert json.loads((tmp_path / "coco.json").read_text()) == json.loads((out / "coco.json").read_text())
     assert main(["evaluate", "--checkpoint", str(tmp_path / "ckpt"), "--coco", str(tmp_path / "instances.json"),
                  "--out", str(out)]) != 0  # --images missing
+
+
+def test_split_all_is_every_scene_folder(tmp_path):
+    from odinseg.inference.evaluate_cli import _scenes
+
+    for scene in ("scene0001_00", "scene0000_00"):
+        for sub in ("color", "pose"):
+            (tmp_path / scene / sub).mkdir(parents=True)
+    for other in ("gt_instance", "gt_semantic", "splits", ".cache"):  # what synth and prepare write beside them
+        (tmp_path / other).mkdir()
+    assert _scenes(tmp_path, "all") == ["scene0000_00", "scene0001_00"]
+    with pytest.raises(InputError, match="no scene folders"):
+        _scenes(tmp_path / "gt_instance", "all")

@@ -60,8 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _scenes(data, split: str) -> list[str]:
     from odinseg.errors import InputError
 
-    if split == "all":
-        names = sorted(p.name for p in data.iterdir() if p.is_dir() and not p.name.startswith("."))
+    if split == "all":  # the scene folders, not gt_instance/, splits/ and other folders beside them
+        from odinseg.train.data import list_scenes
+
+        names = [folder.name for folder in list_scenes(data, "")]
     else:
         listing = data / "splits" / f"{split}.txt"
         if not listing.is_file():
