@@ -3,9 +3,10 @@
 # (MODEL_CARD.md, "Training"): from the same weights, with the same data, steps and CPU time
 # (4420 CPU-s each), P(3D) = 0.6 beat 0.3 on the 8 held-out demo scenes in 3D (AP50 0.132 vs
 # 0.086, mIoU 0.306 vs 0.259) and matched it in 2D (AP50 0.176 vs 0.170); on 8 fresh scenes of
-# seed 1000004 the two were level in 3D (AP50 0.067 vs 0.068, mIoU 0.205 vs 0.200), so
-# the paper there on the evidence of 16 scenes, one run each. Otherwise the stage-2 recipe (configs/odin_tiny_synthetic_2d3d.yaml says where
-# it departs from the paper and why): lr 1e-4 after a 50-step warm-up, x0.1 from step 1700; data
+# seed 1000004 the two were level in 3D (AP50 0.067 vs 0.068, mIoU 0.205 vs 0.200). So this
+# stage departs from the paper there, on the evidence of 16 scenes and one run each. Otherwise
+# the stage-2 recipe (configs/odin_tiny_synthetic_2d3d.yaml says where it departs from the
+# paper and why): lr 1e-4 after a 50-step warm-up, x0.1 from step 1700; data
 # loading in the training process, so that the CPU clock counts it. DATA138: MODEL_CARD.md, "Data".
 #   odinseg train --config configs/odin_tiny_synthetic_stage3.yaml --data DATA138 --out runs/stage3 \
 #     train.init_weights=STAGE2_WEIGHTS --resume
