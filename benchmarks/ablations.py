@@ -264,7 +264,7 @@ def evaluate_checkpoint(checkpoint: Path, run_config: Path, test_folders: list[P
     with ``views`` evenly spaced views per scene (None: every frame)."""
     import torch
 
-    from odinseg.inference.api import build_model
+    from odinseg.checkpoint import build_model
     from odinseg.train.experiment import load_experiment
     from odinseg.train.validation import validate
 

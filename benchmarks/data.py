@@ -30,6 +30,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from odinseg.data.scannet import read_scannet_scene  # noqa: E402
+from odinseg.data.splits import list_scenes  # noqa: E402
 from odinseg.train.augment import augment_scene, augment_views  # noqa: E402
 from odinseg.train.data import (  # noqa: E402
     ImageDataset,
@@ -38,7 +39,6 @@ from odinseg.train.data import (  # noqa: E402
     drop_cameras,
     instance_targets_2d,
     instance_targets_3d,
-    list_scenes,
     sample_frame_indices,
 )
 from odinseg.train.distributed import GlobalBatchSampler  # noqa: E402

@@ -40,9 +40,9 @@ def _geometry_bench():
 
 
 def _config(preset: str):
-    from odinseg.model import presets
+    from odinseg.model.presets import build_preset
 
-    return getattr(presets, preset)()
+    return build_preset(preset)
 
 
 def _batch(views: int, height: int, width: int, seed: int = 0):

@@ -124,7 +124,7 @@ def main() -> None:
     if args.data is None:
         if not args.synth:
             parser.error("pass --data DIR or --synth N")
-        from odinseg.data.synthetic import cli as synth_cli
+        from odinseg.cli import synth as synth_cli
 
         data = Path(tempfile.mkdtemp(prefix="odinseg_stream_"))
         synth_parser = argparse.ArgumentParser()

@@ -73,15 +73,10 @@ def measure(name: str, data: str, steps: int, device_name: str) -> dict:
     """Time ``steps`` training steps of configuration ``name`` in this process."""
     import torch
 
+    from odinseg.data.splits import list_scenes
     from odinseg.model.batch import ImageBatch
     from odinseg.train.criterion import SetCriterion
-    from odinseg.train.data import (
-        SceneDataset,
-        class_list,
-        collate,
-        instance_targets_2d,
-        list_scenes,
-    )
+    from odinseg.train.data import SceneDataset, class_list, collate, instance_targets_2d
     from odinseg.train.distributed import SampleKey
     from odinseg.train.experiment import load_experiment
     from odinseg.train.loop import build_odin
@@ -167,8 +162,9 @@ def step_worker(code_root: str, config_path: str, data: str, batches: int) -> No
     import torch
 
     import odinseg
+    from odinseg.data.splits import list_scenes
     from odinseg.train.criterion import SetCriterion
-    from odinseg.train.data import ImageDataset, SceneDataset, class_list, collate, list_scenes
+    from odinseg.train.data import ImageDataset, SceneDataset, class_list, collate
     from odinseg.train.distributed import SampleKey
     from odinseg.train.experiment import load_experiment
     from odinseg.train.loop import build_odin

@@ -16,11 +16,12 @@ def main(data: str, out: str, per_rank_batch: int) -> None:
     torch.set_num_threads(1)
     from odinseg.config import apply_overrides
     from odinseg.data.classes import scannet20
+    from odinseg.data.splits import list_scenes
     from odinseg.model.odin import ODIN
     from odinseg.model.presets import odin_tiny
     from odinseg.train.augment import AugmentConfig
     from odinseg.train.criterion import LossConfig, SetCriterion
-    from odinseg.train.data import DataConfig, SceneDataset, collate, list_scenes
+    from odinseg.train.data import DataConfig, SceneDataset, collate
     from odinseg.train.distributed import (
         GlobalBatchSampler,
         all_reduce_sum,

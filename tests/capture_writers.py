@@ -2,7 +2,7 @@
 description (cited per writer), not from odinseg's readers; plus the analytic scene they
 write and the comparison of a read-back Scene against it.
 
-The scene is the box room of ``test_inference_targets.room_views`` (depth by exact ray
+The scene is the box room of ``test_geometry_sensor_cloud.room_views`` (depth by exact ray
 casting, OpenCV camera-to-world poses) with a smooth colour pattern (JPEG-friendly).
 """
 
@@ -19,7 +19,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_inference_targets import room_views  # noqa: E402
+from test_geometry_sensor_cloud import room_views  # noqa: E402
 
 
 @dataclass
@@ -290,7 +290,7 @@ def room_colour(points: np.ndarray) -> np.ndarray:
 
 def cast_room(pose: np.ndarray, K: np.ndarray, hw) -> np.ndarray:
     """World points [H,W,3] a camera (OpenCV c2w ``pose``, K) sees on the inside of ROOM."""
-    from test_inference_targets import ROOM
+    from test_geometry_sensor_cloud import ROOM
 
     h, w = hw
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))

@@ -756,7 +756,7 @@ def test_class_rows_reorder_the_class_head_and_keep_no_object_last():
 def run_convert_cli(*argv: str) -> int:
     import argparse
 
-    from odinseg.inference import convert_cli
+    from odinseg.cli import convert_weights as convert_cli
 
     parser = argparse.ArgumentParser()
     convert_cli.add_arguments(parser)

@@ -14,7 +14,7 @@ import pytest
 import torch
 from plyfile import PlyData
 
-from odinseg.inference.boxes import box_corners, min_area_rectangle, oriented_box
+from odinseg.geometry.boxes import box_corners, min_area_rectangle, oriented_box
 from odinseg.inference.outputs import (
     PREDICTIONS_VERSION,
     OutputConfig,

@@ -245,7 +245,7 @@ def test_cli_module_import_is_light_and_exports_are_lazy():
     import subprocess
     import sys
 
-    code = ("import sys, odinseg.evaluation.cli, odinseg.evaluation as e; "
+    code = ("import sys, odinseg.cli.eval, odinseg.evaluation as e; "
             "assert 'numpy' not in sys.modules, 'numpy imported'; "
             "assert callable(e.evaluate_instances) and 'numpy' in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -64,7 +64,7 @@ def test_odin_class_rows_of_the_identity_heads():
 
 
 def test_official_frame_subsampling():
-    from odinseg.inference.evaluate_cli import official_frames
+    from odinseg.cli.evaluate import official_frames
 
     assert official_frames(10, 4).tolist() == [0, 2, 4, 6]  # k = 10 // 4, not spread to the end
     assert official_frames(339, 170).tolist() == list(range(170))  # k = 1: the first 170
@@ -72,7 +72,7 @@ def test_official_frame_subsampling():
 
 
 def test_coco_test_size_is_detectron2_resize_shortest_edge():
-    from odinseg.inference.evaluate_cli import coco_test_size
+    from odinseg.cli.evaluate import coco_test_size
 
     assert coco_test_size(480, 640, 800, 1333) == (800, 1067)  # up, as COCO's 640x480 images are
     assert coco_test_size(300, 1000, 800, 1333) == (400, 1333)  # the longer edge capped
@@ -80,7 +80,7 @@ def test_coco_test_size_is_detectron2_resize_shortest_edge():
 
 
 def test_predictions_map_onto_the_21_classes():
-    from odinseg.inference.evaluate_cli import _map_to_21
+    from odinseg.cli.evaluate import _map_to_21
     from odinseg.inference.results import SceneInstances
 
     ids = {n: i for i, n in zip(matterport3d().ids, matterport3d().names)}
@@ -214,7 +214,7 @@ def test_coco_mode_scores_equal_odinseg_eval_on_its_results(tmp_path):
 
 
 def test_split_all_is_every_scene_folder(tmp_path):
-    from odinseg.inference.evaluate_cli import _scenes
+    from odinseg.cli.evaluate import _scenes
 
     for scene in ("scene0001_00", "scene0000_00"):
         for sub in ("color", "pose"):

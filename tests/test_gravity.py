@@ -83,8 +83,8 @@ def test_a_tilted_prior(clean_room, pitch):
     """Cameras all pitched down with one heading give a prior ``pitch`` off the true up: at 25
     deg the mode search over the normals still finds the floor, at 45 deg it refuses."""
     from odinseg.geometry.gravity import estimate_floor
+    from odinseg.geometry.normals import pixel_normals
     from odinseg.geometry.projection import unproject
-    from odinseg.inference.targets import pixel_normals
 
     poses = clean_room.cam_to_world.double()
     xyz, valid = unproject(clean_room.depth, clean_room.intrinsics.double(), poses)

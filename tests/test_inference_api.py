@@ -13,24 +13,19 @@ import pytest
 import torch
 
 import odinseg
+from odinseg.checkpoint import save_model
 from odinseg.data.classes import scannet20
 from odinseg.data.scene import Scene
 from odinseg.errors import InputError
-from odinseg.inference.api import (
-    Segmenter,
-    _merge_passes,
-    export_checkpoint,
-    load_model,
-    save_model,
-)
-from odinseg.inference.targets import sensor_cloud
+from odinseg.geometry.sensor_cloud import sensor_cloud
+from odinseg.inference.api import Segmenter, _merge_passes, export_checkpoint, load_model
 from odinseg.model.batch import ImageBatch, SceneBatch
 from odinseg.model.odin import ODIN
 from odinseg.model.postprocess import instances_from_logits, semantic_from_logits
 from odinseg.model.presets import odin_tiny
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_inference_targets import room_views  # noqa: E402
+from test_geometry_sensor_cloud import room_views  # noqa: E402
 
 NATIVE = {"short_edge": None}
 

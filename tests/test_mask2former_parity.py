@@ -54,7 +54,7 @@ def official_state(official):
 
 @pytest.fixture(scope="module")
 def converted(official_state):
-    from odinseg.inference.convert_cli import convert_checkpoint
+    from odinseg.checkpoint import convert_checkpoint
 
     return convert_checkpoint(official_state, fmt="mask2former", preset="mask2former_r50")
 
@@ -224,7 +224,7 @@ def test_pkl_of_a_state_dict_with_its_metadata_loads(tmp_path):
 
 
 def test_wrong_format_and_own_checkpoint_are_named(official_state, tmp_path):
-    from odinseg.inference.convert_cli import convert_checkpoint
+    from odinseg.checkpoint import convert_checkpoint
     from odinseg.model.convert import checkpoint_layout
 
     assert checkpoint_layout(official_state) == "mask2former"
@@ -241,7 +241,7 @@ def test_wrong_format_and_own_checkpoint_are_named(official_state, tmp_path):
 
 
 def test_truncated_state_dict_does_not_fill_the_model(official_state):
-    from odinseg.inference.convert_cli import convert_checkpoint
+    from odinseg.checkpoint import convert_checkpoint
 
     half = dict(list(official_state.items())[: len(official_state) // 2])
     with pytest.raises(InputError, match="does not fill mask2former_r50 .*missing"):

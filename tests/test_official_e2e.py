@@ -40,7 +40,7 @@ def official():
 
 @pytest.fixture(scope="module")
 def converted(official):
-    from odinseg.inference.convert_cli import convert_checkpoint
+    from odinseg.checkpoint import convert_checkpoint
 
     _, _, manifest = official
     model, config, classes, report = convert_checkpoint(official_state(manifest), fmt="odin", preset="odin_r50",

@@ -23,11 +23,11 @@ from odinseg.cli import main
 from odinseg.data.scannet import write_scannet_scene
 from odinseg.data.scene import Scene
 from odinseg.data.sens import write_sens
+from odinseg.geometry.sensor_cloud import sensor_cloud
 from odinseg.inference.overlay import LEGEND_WIDTH
-from odinseg.inference.targets import sensor_cloud
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_inference_targets import room_views  # noqa: E402
+from test_geometry_sensor_cloud import room_views  # noqa: E402
 
 SCENE_OUTPUTS = {"instances.ply", "semantic.ply", "predictions.json", "overlays", "viewer.html"}
 

@@ -17,9 +17,9 @@ from odinseg.data.classes import scannet20
 from odinseg.errors import InputError
 from odinseg.evaluation import InstanceEvaluator, scannet_benchmark
 from odinseg.evaluation.streaming import IdentityMetrics
+from odinseg.geometry.sensor_cloud import sensor_cloud_reference
 from odinseg.inference.keyframes import KeyframeConfig, KeyframeSelector, pose_distance
 from odinseg.inference.streaming import StreamingConfig, StreamingSegmenter, match_instances
-from odinseg.inference.targets import sensor_cloud_reference
 
 sys.path.insert(0, str(Path(__file__).parent))
 import _stream_fixtures as room  # noqa: E402

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from odinseg.cli import main
+from odinseg.cli.synth import add_arguments, config_from_args
 from odinseg.data.scannet import read_label_tsv, read_scannet_scene
 from odinseg.data.synthetic import generate
-from odinseg.data.synthetic.cli import add_arguments, config_from_args
 
 TINY = ["--frames", "3", "--height", "48", "--width", "64", "--room-size", "3", "3.5",
         "--objects", "4", "6", "--spacing", "0.05", "--no-progress"]
@@ -148,7 +148,7 @@ def test_command_module_is_light():
     import subprocess
     import sys
 
-    code = ("import sys, odinseg.data.synthetic.cli; "
+    code = ("import sys, odinseg.cli.synth; "
             "print([m for m in ('numpy', 'torch', 'scipy') if m in sys.modules])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

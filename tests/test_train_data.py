@@ -12,6 +12,7 @@ import torch
 from _train_fixtures import FX, HEIGHT_M, make_floor_scene, region_labels, write_dataset
 
 from odinseg.data.classes import scannet20
+from odinseg.data.splits import list_scenes
 from odinseg.geometry import unproject
 from odinseg.train.augment import (
     AugmentConfig,
@@ -31,7 +32,6 @@ from odinseg.train.data import (
     drop_cameras,
     instance_targets_2d,
     instance_targets_3d,
-    list_scenes,
     sample_frame_indices,
 )
 from odinseg.train.distributed import GlobalBatchSampler, SampleKey

@@ -40,6 +40,9 @@ SCANNET20: dict[int, str] = {
 # Predicted (semantic needs them) but ignored by instance evaluation.
 STUFF_IDS: tuple[int, ...] = (1, 2)
 
+# Benchmark ground truth per point: label id * LABEL_DIVISOR + instance id (0 = unannotated).
+LABEL_DIVISOR = 1000
+
 # All 40 NYU40 class names, id -> name (ScanNet's nyu40 label map).
 NYU40: dict[int, str] = {
     1: "wall", 2: "floor", 3: "cabinet", 4: "bed", 5: "chair", 6: "sofa", 7: "table",
@@ -87,6 +90,12 @@ class ClassList:
             raise ValueError(
                 f"label id {label_id} is not in class list {self.name!r} (valid: {list(self.ids)})"
             ) from None
+
+    @property
+    def stuff_classes(self) -> tuple[int, ...]:
+        """Model class indices that are not instance classes (e.g. wall and floor): predicted
+        for the semantic map, never as instances."""
+        return tuple(i for i, label in enumerate(self.ids) if label not in self.instance_ids)
 
     def to_json(self) -> dict:
         return {"name": self.name, "ids": list(self.ids), "names": list(self.names),
@@ -228,3 +237,13 @@ def ai2thor() -> ClassList:
 
 CLASS_LISTS = {"scannet20": scannet20, "scannet200": scannet200, "coco": coco, "matterport3d": matterport3d,
                "matterport3d21": matterport3d21, "s3dis": s3dis, "ai2thor": ai2thor}
+
+
+def benchmark_gt_values(semantic, instance):
+    """The ScanNet benchmark's instance ground truth per point: ``semantic * LABEL_DIVISOR +
+    instance`` where ``instance > 0``, else 0. semantic, instance: [M] int arrays (instance
+    ids below LABEL_DIVISOR; callers check, naming their input) -> [M]."""
+    import numpy as np
+
+    semantic, instance = np.asarray(semantic), np.asarray(instance)
+    return np.where(instance > 0, semantic * LABEL_DIVISOR + instance, 0)

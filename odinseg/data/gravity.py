@@ -15,8 +15,8 @@ MAX_FLOOR_PIXELS = 200_000
 
 def scene_floor(scene: Scene, *, max_pixels: int = MAX_FLOOR_PIXELS) -> FloorEstimate:
     """Estimate the floor plane of ``scene`` from its depth maps (world frame)."""
+    from odinseg.geometry.normals import pixel_normals
     from odinseg.geometry.projection import unproject
-    from odinseg.inference.targets import pixel_normals
 
     scene = scene.to("cpu")
     valid_count = int((scene.depth > 0).sum())

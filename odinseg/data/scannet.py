@@ -43,7 +43,7 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
-from odinseg.data.classes import NYU40, ClassList
+from odinseg.data.classes import LABEL_DIVISOR, NYU40, ClassList, benchmark_gt_values
 from odinseg.data.depth import inpaint_depth as inpaint_depth_frames
 from odinseg.data.images import PNG16_MODES, open_image, read_color_image, read_png16
 from odinseg.data.scene import Scene, invalid_pose_views, resize_image, resize_intrinsics
@@ -789,9 +789,10 @@ def write_benchmark_gt(scene: Scene, instance_path: str | Path | None, semantic_
         raise InputError("scene: benchmark ground truth needs semantic_points and instance_points")
     semantic = scene.semantic_points.cpu().numpy()
     instance = scene.instance_points.cpu().numpy()
-    if instance.max() >= 1000:
-        raise InputError(f"instance_points: ids must stay below 1000 for label*1000+instance, got {instance.max()}")
-    for path, values in ((instance_path, np.where(instance > 0, semantic * 1000 + instance, 0)),
+    if instance.max() >= LABEL_DIVISOR:
+        raise InputError(f"instance_points: ids must stay below {LABEL_DIVISOR} for label*{LABEL_DIVISOR}+instance, "
+                         f"got {instance.max()}")
+    for path, values in ((instance_path, benchmark_gt_values(semantic, instance)),
                          (semantic_path, semantic)):
         if path is None:
             continue

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from odinseg.data.classes import LABEL_DIVISOR  # GT value = class id * 1000 + instance
 from odinseg.errors import InputError
 from odinseg.evaluation.benchmarks import Benchmark
 
@@ -28,7 +29,6 @@ from odinseg.evaluation.benchmarks import Benchmark
 # (e.g. 0.6000000000000001) matter for the strict comparisons, so they are built the same way.
 OVERLAPS: np.ndarray = np.append(np.arange(0.5, 0.95, 0.05), 0.25)
 MIN_REGION_SIZE = 100
-LABEL_DIVISOR = 1000  # GT value = class id * 1000 + instance
 BACKENDS = ("fast", "reference")
 
 _AP_THRESHOLDS = np.flatnonzero(~np.isclose(OVERLAPS, 0.25))

@@ -23,9 +23,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from odinseg.data.classes import LABEL_DIVISOR as DIVISOR
 from odinseg.errors import InputError
 
-DIVISOR = 1000
 STUFF = (1, 2, 22)  # wall, floor, ceiling
 
 

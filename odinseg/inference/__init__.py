@@ -1,4 +1,6 @@
-"""Segment your own data: the Python API, streaming, outputs people can look at.
+"""Segment your own data: the Python API (``Segmenter``), streaming, outputs people can look
+at and the viewer. Checkpoint folders are read and written by :mod:`odinseg.checkpoint`; the
+commands live in :mod:`odinseg.cli`.
 
 Names resolve lazily so that importing this package (e.g. for the CLI's ``--help``) stays
 light: ``from odinseg.inference import Segmenter`` imports torch then.
@@ -9,11 +11,14 @@ from __future__ import annotations
 import importlib
 
 _EXPORTS = {
-    "load_model": "api", "Segmenter": "api", "SegmenterConfig": "api", "save_model": "api",
-    "SceneInstances": "results", "ImageInstances": "results",
-    "StreamingSegmenter": "streaming", "StreamingConfig": "streaming", "stream_scene": "streaming",
-    "OutputConfig": "outputs",
-    "write_scene_outputs": "outputs", "write_image_outputs": "outputs", "write_viewer": "viewer",
+    "load_model": "odinseg.inference.api", "Segmenter": "odinseg.inference.api",
+    "SegmenterConfig": "odinseg.inference.api", "export_checkpoint": "odinseg.inference.api",
+    "save_model": "odinseg.checkpoint",
+    "SceneInstances": "odinseg.inference.results", "ImageInstances": "odinseg.inference.results",
+    "StreamingSegmenter": "odinseg.inference.streaming", "StreamingConfig": "odinseg.inference.streaming",
+    "stream_scene": "odinseg.inference.streaming",
+    "OutputConfig": "odinseg.inference.outputs", "write_scene_outputs": "odinseg.inference.outputs",
+    "write_image_outputs": "odinseg.inference.outputs", "write_viewer": "odinseg.inference.viewer",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -21,5 +26,5 @@ __all__ = sorted(_EXPORTS)
 
 def __getattr__(name: str):
     if name in _EXPORTS:
-        return getattr(importlib.import_module(f"odinseg.inference.{_EXPORTS[name]}"), name)
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
     raise AttributeError(f"module 'odinseg.inference' has no attribute {name!r}")

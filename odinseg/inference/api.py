@@ -10,7 +10,7 @@
     segmenter = odinseg.load_model("ckpt", class_names=["chair", "table", "lamp"])
 
 Targets: the scene's points (mesh vertices) when it has them, else the 2 cm voxels of its
-sensor point cloud (:mod:`odinseg.inference.targets`); superpoints from
+sensor point cloud (:mod:`odinseg.geometry.sensor_cloud`); superpoints from
 ``odinseg.geometry.segment_points`` when the scene carries no segments. Long sequences run in
 passes of at most ``views_per_pass`` views (views interleaved, so every pass covers the whole
 trajectory), merged on the shared target points: memory stays flat as views grow.
@@ -19,7 +19,6 @@ trajectory), merged on the shared target points: memory stays flat as views grow
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -28,26 +27,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from odinseg.checkpoint import save_model
-from odinseg.data.classes import ClassList, scannet20
+from odinseg import checkpoint
+from odinseg.data.classes import ClassList
 from odinseg.data.scene import Scene, resize_image, resize_intrinsics
 from odinseg.errors import InputError
-from odinseg.inference.results import ImageInstances, SceneInstances
-from odinseg.inference.targets import (
+from odinseg.geometry.normals import estimate_normals
+from odinseg.geometry.sensor_cloud import (
     PIXEL_MATCH_DISTANCE,
     VOXEL_SIZE,
-    estimate_normals,
     pixel_to_point,
     sensor_cloud,
 )
+from odinseg.inference.results import ImageInstances, SceneInstances
 
 log = logging.getLogger(__name__)
-
-SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "resources" / "odin_tiny_synthetic"
-CHECKPOINT_FILES = ("model.safetensors", "config.yaml", "classes.json")
-# Optional file of a checkpoint folder: SegmenterConfig defaults that suit that model.
-INFERENCE_FILE = "inference.yaml"
-PRESETS = ("odin_tiny", "odin_r50", "odin_swin_b")
 
 
 @dataclass
@@ -194,8 +187,7 @@ class Segmenter:
             raise InputError(f"views_per_pass: expected >= 0 (0 = all views in one pass), "
                              f"got {self.config.views_per_pass}")
         # wall/floor (any class not evaluated as instances) never become instances
-        self.ignore_classes = tuple(i for i, label in enumerate(classes.ids)
-                                    if label not in classes.instance_ids)
+        self.ignore_classes = classes.stuff_classes
 
     # ------------------------------------------------------------------ shared
 
@@ -203,14 +195,6 @@ class Segmenter:
         if class_logits.shape[-1] != len(self.classes) + 1:
             raise InputError(f"classes: the model predicts {class_logits.shape[-1] - 1} classes but the "
                              f"class list {self.classes.name!r} has {len(self.classes)}")
-
-    def _instances(self, class_logits: torch.Tensor, mask_logits: torch.Tensor, *, image: bool = False):
-        from odinseg.model.postprocess import instances_from_logits
-
-        ignore = self.ignore_classes
-        if image and getattr(self.model.config, "token_mode", "valid") == "official":
-            ignore = ()  # the official 2D inference skips no class (SKIP_CLASSES_2D is unset)
-        return instances_from_logits(class_logits, mask_logits, topk=self.config.topk, ignore_classes=ignore)
 
     def _label_ids(self, model_classes: torch.Tensor) -> torch.Tensor:
         return torch.tensor(self.classes.ids, dtype=torch.int64)[model_classes.cpu()]
@@ -225,7 +209,7 @@ class Segmenter:
         downscaled (``short_edge``) the masks (bilinear) and the semantic map (nearest) are
         resized back to the image, so memory stays O(K*H*W) bools, not O(Q*H*W) floats."""
         from odinseg.model.batch import ImageBatch
-        from odinseg.model.postprocess import image_mask_logits, semantic_from_logits
+        from odinseg.model.postprocess import decode_image
 
         image = _image_tensor(rgb)
         height, width = image.shape[1:]
@@ -235,12 +219,12 @@ class Segmenter:
             resized = resize_image(image.permute(1, 2, 0).numpy(), model_hw, nearest=False)
             model_image = torch.from_numpy(np.ascontiguousarray(resized)).permute(2, 0, 1)
         out = self.model(ImageBatch(model_image[None].to(self.device)), text=self.text)
-        class_logits = out.class_logits[-1, 0].float().cpu()  # [Q,C+1]
-        self._check_outputs(class_logits)
-        logits = image_mask_logits(out.mask_logits[-1, 0].float(), out.padded_hw, model_hw).cpu().flatten(1)  # [Q,h*w]
-        masks, classes, scores = self._instances(class_logits, logits, image=True)
-        semantic = self._label_ids(semantic_from_logits(class_logits, logits)).reshape(model_hw)
-        masks = masks.reshape(-1, *model_hw)
+        self._check_outputs(out.class_logits)
+        decoded = decode_image(out, model_hw, topk=self.config.topk, ignore_classes=self.ignore_classes,
+                               device="cpu")
+        classes, scores = decoded.classes, decoded.scores
+        semantic = self._label_ids(decoded.semantic.argmax(0)).reshape(model_hw)
+        masks = decoded.masks.reshape(-1, *model_hw)
         if model_hw != (height, width):  # back to the input size, a few masks at a time
             full = torch.empty(masks.shape[0], height, width, dtype=torch.bool)
             for k in range(0, masks.shape[0], 4):
@@ -250,7 +234,7 @@ class Segmenter:
             masks = full
             semantic = torch.from_numpy(resize_image(semantic.numpy().astype(np.int32), (height, width),
                                                      nearest=True)).long()
-        result = ImageInstances(masks=masks, label_ids=self._label_ids(classes), scores=scores.float(),
+        result = ImageInstances(masks=masks, label_ids=self._label_ids(classes), scores=scores,
                                 semantic=semantic, classes=self.classes, rgb=image)
         return result.filter(self.config.score_threshold) if self.config.score_threshold > 0 else result
 
@@ -291,21 +275,13 @@ class Segmenter:
         """One model pass: (masks [K,M] bool, model classes [K], scores [K], semantic class
         scores [C,M])."""
         from odinseg.model.batch import SceneBatch
+        from odinseg.model.postprocess import decode_scene
 
         batch = SceneBatch.from_scenes([scene]).to(self.device)
         out = self.model(batch, text=self.text)
-        class_logits = out.class_logits[-1, 0].float().cpu()  # [Q,C+1]
-        self._check_outputs(class_logits)
-        token_logits = out.mask_logits[0][-1].float().cpu()  # [Q,T]
-        point_to_token = out.point_to_token[0].cpu()  # [M]
-        if getattr(self.model.config, "token_mode", "valid") == "official":
-            # official scores average the sigmoid over target points, not tokens (segments)
-            token_logits = token_logits[:, point_to_token]
-            point_to_token = torch.arange(point_to_token.numel())
-        masks, classes, scores = self._instances(class_logits, token_logits)
-        probs = class_logits.softmax(-1)[:, :-1]  # [Q,C]
-        semantic_scores = torch.einsum("qc,qt->ct", probs, token_logits.sigmoid())  # [C,T]
-        return masks[:, point_to_token], classes, scores.float(), semantic_scores[:, point_to_token]
+        self._check_outputs(out.class_logits)
+        decoded = decode_scene(out, topk=self.config.topk, ignore_classes=self.ignore_classes, device="cpu")
+        return decoded.masks, decoded.classes, decoded.scores, decoded.semantic
 
     def segment_scene(self, scene: Scene, *, progress: bool = False) -> SceneInstances:
         """3D instances of a posed RGB-D scene on its target points (world coordinates).
@@ -349,88 +325,6 @@ class Segmenter:
 # ---------------------------------------------------------------------- checkpoints
 
 
-def _read_classes(path: Path) -> ClassList:
-    try:
-        return ClassList.from_json(json.loads(path.read_text(encoding="utf-8")))
-    except FileNotFoundError:
-        raise InputError(f"{path}: not found (a checkpoint folder needs {', '.join(CHECKPOINT_FILES)})") from None
-    except (ValueError, KeyError, TypeError) as error:
-        raise InputError(f"{path}: not a valid class list ({error})") from None
-
-
-def _read_weights(path: Path) -> dict[str, torch.Tensor]:
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
-    if not path.is_file():
-        raise InputError(f"{path}: not found (a checkpoint folder needs {', '.join(CHECKPOINT_FILES)})")
-    try:
-        state = load_file(str(path))
-    except (SafetensorError, OSError, ValueError) as error:
-        raise InputError(f"{path}: unreadable safetensors file ({error})") from None
-    # the shipped model stores fp16/bf16: upcast to float32 for inference
-    return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
-
-
-def resolve_checkpoint(folder_or_preset: str | Path | None) -> Path | str:
-    """The checkpoint folder (or preset name) that ``folder_or_preset`` names; InputError
-    when it is neither a folder with the checkpoint files nor a preset."""
-    if folder_or_preset is None:
-        if not (SHIPPED_MODEL / CHECKPOINT_FILES[0]).is_file():
-            raise InputError(f"{SHIPPED_MODEL}: the shipped model is not installed; pass a checkpoint folder")
-        return SHIPPED_MODEL
-    if isinstance(folder_or_preset, str) and folder_or_preset in PRESETS:
-        return folder_or_preset
-    folder = Path(folder_or_preset)
-    if not folder.is_dir():
-        raise InputError(f"{folder}: not a checkpoint folder ({', '.join(CHECKPOINT_FILES)}) "
-                         f"nor a preset name ({', '.join(PRESETS)})")
-    for name in CHECKPOINT_FILES:
-        if not (folder / name).is_file():
-            raise InputError(f"{folder / name}: not found (a checkpoint folder needs "
-                             f"{', '.join(CHECKPOINT_FILES)})")
-    return folder
-
-
-def class_head_kind(checkpoint: str | Path) -> str:
-    """"linear" (closed vocabulary) or "text" (open vocabulary) for a resolved checkpoint
-    folder or preset name, read from its config without loading any weight."""
-    from odinseg.config import load_config
-    from odinseg.model import presets
-    from odinseg.model.odin import ODINConfig
-
-    if isinstance(checkpoint, str):
-        return getattr(presets, checkpoint)(num_classes=len(scannet20())).class_head.kind
-    return load_config(Path(checkpoint) / "config.yaml", ODINConfig).class_head.kind
-
-
-def build_model(folder_or_preset: str | Path | None = None):
-    """(model, classes, folder) from a checkpoint folder, a preset name (random weights;
-    folder None) or, with None, the shipped model."""
-    from odinseg.config import load_config
-    from odinseg.model import presets
-    from odinseg.model.odin import ODIN, ODINConfig
-
-    resolved = resolve_checkpoint(folder_or_preset)
-    if isinstance(resolved, str):
-        log.warning("preset %s: randomly initialised weights (untrained)", resolved)
-        classes = scannet20()
-        return ODIN(getattr(presets, resolved)(num_classes=len(classes))), classes, None
-    folder = resolved
-    config = load_config(folder / "config.yaml", ODINConfig)
-    # The checkpoint holds every weight: skip the backbone's pre-trained initialisation (its
-    # file, e.g. the optional ImageNet MobileNetV2 package, need not exist where we infer).
-    config.backbone.weights = ""
-    classes = _read_classes(folder / "classes.json")
-    state = _read_weights(folder / "model.safetensors")
-    model = ODIN(config)
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        raise InputError(f"{folder / 'model.safetensors'}: weights do not match config.yaml "
-                         f"(missing {sorted(missing)[:3]}, unexpected {sorted(unexpected)[:3]})")
-    return model, classes, folder
-
-
 def load_model(folder_or_preset: str | Path | None = None, *, device: str | torch.device = "cpu",
                class_names: Sequence[str] | None = None, **options) -> Segmenter:
     """A :class:`Segmenter` for a checkpoint folder (DESIGN.md section 5: model.safetensors,
@@ -440,10 +334,10 @@ def load_model(folder_or_preset: str | Path | None = None, *, device: str | torc
     the folder's optional ``inference.yaml`` (the settings that suit that model)."""
     from odinseg.config import config_from_dict, config_to_dict, load_config
 
-    model, classes, folder = build_model(folder_or_preset)
+    model, classes, folder = checkpoint.build_model(folder_or_preset)
     config = SegmenterConfig()
-    if folder is not None and (folder / INFERENCE_FILE).is_file():
-        config = load_config(folder / INFERENCE_FILE, SegmenterConfig)
+    if folder is not None and (folder / checkpoint.INFERENCE_FILE).is_file():
+        config = load_config(folder / checkpoint.INFERENCE_FILE, SegmenterConfig)
     unknown = sorted(set(options) - set(config_to_dict(config)))
     if unknown:
         raise InputError(f"{unknown[0]}: not a Segmenter option (expected one of "
@@ -456,18 +350,13 @@ def load_model(folder_or_preset: str | Path | None = None, *, device: str | torc
 def export_checkpoint(source: str | Path, destination: str | Path, *, half: bool = True,
                       **inference_options) -> Path:
     """Copy a checkpoint folder (e.g. a training run's ``RUN/checkpoints/step_<N>``) into a
-    shippable one: weights in fp16 (``half``), config.yaml, classes.json and, when
-    ``inference_options`` (SegmenterConfig fields) are given, an ``inference.yaml`` that
-    ``load_model`` uses as defaults. Returns the destination folder."""
-    from odinseg.config import config_to_dict, save_config
+    shippable one (:func:`odinseg.checkpoint.export_checkpoint`); ``inference_options``
+    (SegmenterConfig fields), when given, become its ``inference.yaml``, which ``load_model``
+    uses as defaults. Returns the destination folder."""
+    from odinseg.config import config_to_dict
 
-    model, classes, folder = build_model(source)
-    if folder is None:
-        raise InputError(f"{source}: a preset has no trained weights to export")
     unknown = sorted(set(inference_options) - set(config_to_dict(SegmenterConfig())))
     if unknown:
         raise InputError(f"{unknown[0]}: not a Segmenter option")
-    destination = save_model(model, model.config, classes, destination, half=half)
-    if inference_options:
-        save_config(SegmenterConfig(**inference_options), destination / INFERENCE_FILE)
-    return destination
+    inference = SegmenterConfig(**inference_options) if inference_options else None
+    return checkpoint.export_checkpoint(source, destination, half=half, inference=inference)

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from odinseg.data.classes import LABEL_DIVISOR
 from odinseg.inference.palette import class_colors, color_points_by_instance
 from odinseg.inference.results import ImageInstances, SceneInstances
 
@@ -195,8 +196,8 @@ def panoptic_summary(result: SceneInstances, values: np.ndarray) -> list[dict]:
     segments, counts = np.unique(values[values > 0], return_counts=True)
     return [{"value": int(v), "label_id": int(v) // 1000,
              "label": result.classes.name_of(int(v) // 1000) if int(v) // 1000 in result.classes.ids
-             else str(int(v) // 1000), "instance": int(v) % 1000, "num_points": int(c),
-             "kind": "stuff" if int(v) % 1000 == 0 else "thing"} for v, c in zip(segments, counts)]
+             else str(int(v) // LABEL_DIVISOR), "instance": int(v) % LABEL_DIVISOR, "num_points": int(c),
+             "kind": "stuff" if int(v) % LABEL_DIVISOR == 0 else "thing"} for v, c in zip(segments, counts)]
 
 
 def write_scene_outputs(result: SceneInstances, rgb, out_dir: str | Path, *, min_score: float = 0.5,

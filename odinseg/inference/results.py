@@ -11,12 +11,10 @@ from dataclasses import dataclass, field
 
 import torch
 
-from odinseg.data.classes import ClassList
-
-# Panoptic "stuff" classes (NYU40 ids): wall, floor, ceiling; every other class is a thing.
-STUFF_IDS = (1, 2, 22)
-# Panoptic values are label_id * PANOPTIC_DIVISOR + instance number (the ScanNet GT encoding).
-PANOPTIC_DIVISOR = 1000
+from odinseg.data.classes import LABEL_DIVISOR, ClassList
+from odinseg.evaluation.panoptic import (
+    STUFF as STUFF_IDS,  # wall, floor, ceiling; the rest are things
+)
 
 
 def _first_covering(masks: torch.Tensor, scores: torch.Tensor, min_score: float) -> torch.Tensor:
@@ -126,14 +124,14 @@ class SceneInstances:
         things = things.deployable(score_threshold=min_score, min_points=min_points,
                                    non_overlapping=True)
         things = things.select(things.masks.any(1)) if things.num_instances else things
-        if things.num_instances >= PANOPTIC_DIVISOR:
+        if things.num_instances >= LABEL_DIVISOR:
             raise ValueError(f"panoptic: {things.num_instances} things do not fit the label * "
-                             f"{PANOPTIC_DIVISOR} + instance encoding (raise min_score)")
-        out = torch.where(torch.isin(self.semantic, stuff), self.semantic * PANOPTIC_DIVISOR, 0)
+                             f"{LABEL_DIVISOR} + instance encoding (raise min_score)")
+        out = torch.where(torch.isin(self.semantic, stuff), self.semantic * LABEL_DIVISOR, 0)
         if things.num_instances == 0:
             return out
         owner = things.point_instance()
-        value = things.label_ids[owner.clamp_min(0)] * PANOPTIC_DIVISOR + owner + 1
+        value = things.label_ids[owner.clamp_min(0)] * LABEL_DIVISOR + owner + 1
         return torch.where(owner >= 0, value, out)
 
     def centroids(self) -> torch.Tensor:
@@ -144,8 +142,8 @@ class SceneInstances:
 
     def oriented_boxes(self) -> torch.Tensor:
         """[K,7] float32 gravity-aligned boxes (cx, cy, cz, length, width, height, yaw), world z
-        up (see :func:`odinseg.inference.boxes.oriented_box`); NaN for an empty mask."""
-        from odinseg.inference.boxes import oriented_box
+        up (see :func:`odinseg.geometry.boxes.oriented_box`); NaN for an empty mask."""
+        from odinseg.geometry.boxes import oriented_box
 
         out = torch.full((self.num_instances, 7), float("nan"), dtype=torch.float32)
         for k in range(self.num_instances):

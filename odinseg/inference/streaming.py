@@ -9,7 +9,7 @@ long scans).
 How it works. Each accepted frame goes through keyframe selection
 (:mod:`odinseg.inference.keyframes`: pose distance, then view overlap with what is already
 mapped); only keyframes are kept. A keyframe's pixels are pooled into the map's 2 cm voxels
-(the same sensor cloud as :func:`odinseg.inference.targets.sensor_cloud`; map points keep
+(the same sensor cloud as :func:`odinseg.geometry.sensor_cloud.sensor_cloud`; map points keep
 their index as the map grows). After every ``update_every`` new keyframes the model runs once
 on the last ``window`` keyframes, predicting on the map points those keyframes see. The
 window's instances are matched to the map's instances of the same class by 3D mask IoU on
@@ -48,10 +48,11 @@ import torch
 
 from odinseg.data.scene import Scene
 from odinseg.errors import InputError
+from odinseg.geometry.normals import nonzero_normals
+from odinseg.geometry.sensor_cloud import view_voxel_sums
 from odinseg.inference.api import Segmenter
 from odinseg.inference.keyframes import KeyframeConfig, KeyframeSelector, pack_keys, pose_distance
 from odinseg.inference.results import SceneInstances
-from odinseg.inference.targets import _nonzero_normals, view_voxel_sums
 
 KEYFRAME = "keyframe"
 FRAME = "frame"
@@ -86,7 +87,7 @@ class _Keyframe:
 
 class _PointMap:
     """The map's 2 cm voxels: per-voxel sums (xyz, rgb, normal, count; see
-    targets.view_voxel_sums) in insertion order, so a point's index never changes."""
+    sensor_cloud.view_voxel_sums) in insertion order, so a point's index never changes."""
 
     def __init__(self, voxel_size: float) -> None:
         self.voxel_size = float(voxel_size)
@@ -122,7 +123,7 @@ class _PointMap:
         count = total[:, 9:]
         points = (total[:, :3] / count).to(torch.float32)
         colors = (total[:, 3:6] / count).round().clamp(0, 255).to(torch.uint8)
-        normals = _nonzero_normals(torch.nn.functional.normalize(total[:, 6:9], dim=-1))
+        normals = nonzero_normals(torch.nn.functional.normalize(total[:, 6:9], dim=-1))
         return points, colors, normals.to(torch.float32)
 
 

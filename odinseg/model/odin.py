@@ -116,6 +116,10 @@ class ODINOutput:
         ``target_points[b] [M_b,3]`` (world frame) are the given points or, without points,
         the 2 cm sensor voxel centres; ``point_to_voxel[b]`` / ``voxel_to_token[b]`` expose
         the 2 cm target voxels in between (ground-truth segment masks are built from them).
+    How to read it (``odinseg.model.postprocess``), set by the token mode: ``scores_over_points``:
+    an instance's score averages its mask over target points, not tokens (official: True);
+    ``skips_classes_2d``: the stuff classes never become 2D instances (official: False, its
+    SKIP_CLASSES_2D is unset).
     """
 
     class_logits: torch.Tensor
@@ -126,6 +130,8 @@ class ODINOutput:
     target_points: list[torch.Tensor] | None = None
     point_to_voxel: list[torch.Tensor] | None = None
     voxel_to_token: list[torch.Tensor] | None = None
+    scores_over_points: bool = False
+    skips_classes_2d: bool = True
 
     @property
     def is_3d(self) -> bool:
@@ -274,18 +280,21 @@ class ODIN(nn.Module):
 
     def forward_head(self, features: ODINFeatures, *, text: TextTokens | None = None,
                      generator: torch.Generator | None = None) -> ODINOutput:
+        official = self.config.token_mode == "official"
         if features.mode == "2d":
             class_logits, mask_logits = self.mask_decoder.forward_2d(
                 features.multi_scale, features.mask_features, text=text)
             return ODINOutput(class_logits=class_logits, mask_logits=mask_logits,
-                              padded_hw=features.padded_hw, image_hw=features.image_hw)
+                              padded_hw=features.padded_hw, image_hw=features.image_hw,
+                              skips_classes_2d=not official)
         class_logits, mask_logits = self.mask_decoder.forward_3d(
             features.levels, features.mask_targets, text=text, generator=generator)
         targets = features.targets
         return ODINOutput(class_logits=class_logits, mask_logits=mask_logits,
                           padded_hw=features.padded_hw, image_hw=features.image_hw,
                           point_to_token=targets.point_to_token, target_points=features.target_points,
-                          point_to_voxel=targets.point_to_voxel, voxel_to_token=targets.voxel_to_token)
+                          point_to_voxel=targets.point_to_voxel, voxel_to_token=targets.voxel_to_token,
+                          scores_over_points=official)
 
     def _features_2d(self, rgb: torch.Tensor) -> ODINFeatures:
         x, image_hw, padded_hw = self._normalise(rgb)

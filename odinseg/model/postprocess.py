@@ -8,11 +8,17 @@ Semantic: argmax_c sum_q p(q, c) * sigmoid(m_q).
 
 Tokens ``T`` are whatever the masks are predicted on (pixels, target voxels or segments);
 broadcast to points with ``odinseg.geometry.segment_broadcast`` / ``point_to_token``.
+
+:func:`decode_scene` and :func:`decode_image` take a model output (``ODINOutput``) to
+instances on its target points / image pixels: the one decoder of the API and of
+validation. How a model wants its outputs read travels with the output
+(``ODINOutput.scores_over_points`` and ``skips_classes_2d``, set by the model's token mode).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 
@@ -85,6 +91,13 @@ def image_mask_logits(mask_logits: torch.Tensor, padded_hw: Sequence[int], image
     return logits[0, :, :int(image_hw[0]), :int(image_hw[1])]
 
 
+def semantic_scores(class_logits: torch.Tensor, mask_logits: torch.Tensor) -> torch.Tensor:
+    """Per-class semantic scores [C,T] = sum_q p(q, c) * sigmoid(m_q) (no-object dropped).
+    class_logits: [Q,C+1]; mask_logits: [Q,T]."""
+    probs = class_logits.float().softmax(-1)[:, :-1]  # [Q,C]
+    return torch.einsum("qc,qt->ct", probs, mask_logits.float().sigmoid())
+
+
 def semantic_from_logits(
     class_logits: torch.Tensor,
     mask_logits: torch.Tensor,
@@ -96,10 +109,57 @@ def semantic_from_logits(
     class_logits: [Q,C+1]; mask_logits: [Q,T]; ``ignore_classes`` are never predicted.
     """
     _check_logits(class_logits, mask_logits)
-    probs = _class_probabilities(class_logits, ignore_classes)  # [Q,C]
-    scores = torch.einsum("qc,qt->ct", probs, mask_logits.float().sigmoid())  # [C,T]
+    _class_probabilities(class_logits, ignore_classes)  # validates ignore_classes
+    scores = semantic_scores(class_logits, mask_logits)  # [C,T]
     if ignore_classes:
-        if len(set(int(c) for c in ignore_classes)) >= probs.shape[1]:
+        if len(set(int(c) for c in ignore_classes)) >= scores.shape[0]:
             raise InputError("ignore_classes: expected at least one class left to predict")
         scores[list(ignore_classes)] = -1.0
     return scores.argmax(0)
+
+
+@dataclass
+class Decoded:
+    """Instances of one scene or image. masks [K,M] bool over the M target points (3D) or the
+    H*W pixels (2D, row-major); classes [K] model class indices; scores [K] float32, in
+    descending class probability; semantic [C,M] per-class semantic scores (None unless asked)."""
+
+    masks: torch.Tensor
+    classes: torch.Tensor
+    scores: torch.Tensor
+    semantic: torch.Tensor | None = None
+
+
+def decode_scene(output, scene: int = 0, *, topk: int | None = None, ignore_classes: Sequence[int] = (),
+                 device: str | torch.device | None = None) -> Decoded:
+    """The final prediction of scene ``scene`` of a 3D model output, on its target points.
+
+    ``ignore_classes`` (e.g. ``ClassList.stuff_classes``) never become instances; ``device``:
+    where to decode (None: where the output is). An output whose ``scores_over_points`` is set
+    (official token mode) scores masks over target points instead of tokens."""
+    class_logits = output.class_logits[-1, scene].float().to(device)  # [Q,C+1]
+    token_logits = output.mask_logits[scene][-1].float().to(device)  # [Q,T]
+    point_to_token = output.point_to_token[scene].to(device)  # [M]
+    if getattr(output, "scores_over_points", False):
+        token_logits = token_logits[:, point_to_token]
+        point_to_token = torch.arange(point_to_token.numel(), device=point_to_token.device)
+    masks, classes, scores = instances_from_logits(class_logits, token_logits, topk=topk,
+                                                   ignore_classes=ignore_classes)
+    semantic = semantic_scores(class_logits, token_logits)[:, point_to_token]
+    return Decoded(masks[:, point_to_token], classes, scores.float(), semantic)
+
+
+def decode_image(output, image_hw: Sequence[int], image: int = 0, *, topk: int | None = None,
+                 ignore_classes: Sequence[int] = (), semantic: bool = True,
+                 device: str | torch.device | None = None) -> Decoded:
+    """The final prediction of image ``image`` of a 2D model output at ``image_hw`` (the
+    unpadded input size): masks bilinearly upsampled from stride 4 (see
+    :func:`image_mask_logits`). ``ignore_classes`` apply unless the output's
+    ``skips_classes_2d`` is False (official token mode skips none in 2D); ``semantic``: also
+    the per-pixel semantic scores."""
+    class_logits = output.class_logits[-1, image].float().to(device)  # [Q,C+1]
+    logits = image_mask_logits(output.mask_logits[-1, image].float(), output.padded_hw, image_hw)
+    logits = logits.to(device).flatten(1)  # [Q,H*W]
+    ignore = ignore_classes if getattr(output, "skips_classes_2d", True) else ()
+    masks, classes, scores = instances_from_logits(class_logits, logits, topk=topk, ignore_classes=ignore)
+    return Decoded(masks, classes, scores.float(), semantic_scores(class_logits, logits) if semantic else None)

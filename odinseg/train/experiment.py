@@ -2,7 +2,7 @@
 
 ::
 
-    preset: odin_tiny          # odinseg.model.presets function giving the ODINConfig
+    preset: odin_tiny          # a registered odinseg.model.presets name giving the ODINConfig
     model: {decoder: {...}}    # partial ODINConfig keys applied on top of the preset
     data: {...}                # DataConfig
     augment: {...}             # AugmentConfig
@@ -77,16 +77,14 @@ def load_experiment(path: str | Path | None, overrides: list[str] | tuple[str, .
 
 def build_model_config(config: ExperimentConfig, num_classes: int):
     """The ODINConfig of a run: ``preset(num_classes)`` updated with the ``model`` keys."""
-    from odinseg.model import presets
     from odinseg.model.odin import ODINConfig
+    from odinseg.model.presets import build_preset
 
-    factory = getattr(presets, config.preset, None)
-    if config.preset.startswith("_") or not callable(factory):
-        names = sorted(n for n in dir(presets) if n.startswith("odin_") and callable(getattr(presets, n)))
-        raise InputError(f"config key 'preset': unknown model preset {config.preset!r} (available: {names})")
-    base = factory(num_classes=num_classes)
-    model_config = config_from_dict(ODINConfig, config.model, base=base, prefix="model")
-    return model_config
+    try:
+        base = build_preset(config.preset, num_classes=num_classes)
+    except InputError as error:
+        raise InputError(f"config key 'preset': {error}") from None
+    return config_from_dict(ODINConfig, config.model, base=base, prefix="model")
 
 
 def resolved(config: ExperimentConfig, model_config: Any) -> ExperimentConfig:

@@ -33,6 +33,7 @@ import torch
 
 from odinseg.config import config_to_dict, save_config
 from odinseg.data.classes import ClassList
+from odinseg.data.splits import has_split, list_scenes
 from odinseg.errors import InputError
 from odinseg.geometry import fast_knn
 from odinseg.train import checkpoint as ckpt
@@ -46,8 +47,6 @@ from odinseg.train.data import (
     class_list,
     coco_categories,
     collate,
-    has_split,
-    list_scenes,
     seen_classes,
 )
 from odinseg.train.distributed import (
@@ -601,7 +600,7 @@ class Validation2DSet:
 def _validation_2d_set(config: ExperimentConfig, classes: ClassList, val_folders: list[Path],
                        open_vocabulary: bool) -> Validation2DSet | None:
     """``data.coco_val`` or, without it, frames of the validation scenes (None when neither)."""
-    stuff = tuple(i for i, label in enumerate(classes.ids) if label not in classes.instance_ids)
+    stuff = classes.stuff_classes
     if not config.data.coco_val:
         if not val_folders:
             return None

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from odinseg.data.classes import ClassList
+from odinseg.data.classes import ClassList, benchmark_gt_values
 from odinseg.errors import InputError
 from odinseg.train.augment import restrict_targets
 from odinseg.train.distributed import DistributedContext
@@ -62,11 +62,10 @@ def validate(model: torch.nn.Module, folders: list[Path], classes: ClassList, co
     from odinseg.evaluation.benchmarks import benchmark_for_classes
     from odinseg.evaluation.instance import scene_statistics
     from odinseg.model.batch import SceneBatch
-    from odinseg.model.postprocess import instances_from_logits, semantic_from_logits
+    from odinseg.model.postprocess import decode_scene
 
     context = context or DistributedContext()
     benchmark = benchmark_for_classes(classes)
-    ignore = [i for i, label in enumerate(classes.ids) if label not in classes.instance_ids]
     label_ids = torch.tensor(classes.ids, dtype=torch.int64)
     instance_stats = []
     semantic = SemanticEvaluator(benchmark)
@@ -88,19 +87,13 @@ def validate(model: torch.nn.Module, folders: list[Path], classes: ClassList, co
         with autocast():
             batch = SceneBatch.from_scenes([scene]).to(device)
             output = model(batch) if class_names is None else model(batch, class_names=list(class_names))
-        class_logits = output.class_logits[-1, 0].float()
-        mask_logits = output.mask_logits[0][-1].float()
-        point_to_token = output.point_to_token[0]
-        masks, model_classes, scores = instances_from_logits(class_logits, mask_logits, ignore_classes=ignore)
-        instance = scene.instance_points.numpy()
+        decoded = decode_scene(output, ignore_classes=classes.stuff_classes)
         semantic_gt = scene.semantic_points.numpy()
-        gt = np.where(instance > 0, semantic_gt * 1000 + instance, 0)
-        stats = scene_statistics(gt, masks[:, point_to_token].cpu().numpy(),
-                                 label_ids[model_classes.cpu()].numpy(), scores.cpu().numpy(), benchmark,
-                                 scene_id=scene.scene_id)
+        gt = benchmark_gt_values(semantic_gt, scene.instance_points.numpy())
+        stats = scene_statistics(gt, decoded.masks.cpu().numpy(), label_ids[decoded.classes.cpu()].numpy(),
+                                 decoded.scores.cpu().numpy(), benchmark, scene_id=scene.scene_id)
         instance_stats.append((scene.scene_id, stats))
-        predicted = semantic_from_logits(class_logits, mask_logits)[point_to_token].cpu()
-        semantic.add(scene.scene_id, semantic_gt, label_ids[predicted].numpy())
+        semantic.add(scene.scene_id, semantic_gt, label_ids[decoded.semantic.argmax(0).cpu()].numpy())
     model.train(was_training)
 
     parts = _gather((instance_stats, semantic.confusion), context)
@@ -150,15 +143,13 @@ def image_instances(model: torch.nn.Module, rgb: torch.Tensor, *, class_names: S
     """Instances of one image at its own size. rgb: [3,H,W] uint8 -> (masks [K,H,W] bool,
     model classes [K], scores [K])."""
     from odinseg.model.batch import ImageBatch
-    from odinseg.model.postprocess import image_mask_logits, instances_from_logits
+    from odinseg.model.postprocess import decode_image
 
     batch = ImageBatch(rgb[None])
     out = model(batch) if class_names is None else model(batch, class_names=list(class_names))
     height, width = rgb.shape[1:]
-    logits = image_mask_logits(out.mask_logits[-1, 0].float(), out.padded_hw, (height, width))  # [Q,H,W]
-    masks, classes, scores = instances_from_logits(out.class_logits[-1, 0].float(), logits.flatten(1),
-                                                   topk=topk, ignore_classes=ignore_classes)
-    return masks.view(-1, height, width), classes, scores
+    decoded = decode_image(out, (height, width), topk=topk, ignore_classes=ignore_classes, semantic=False)
+    return decoded.masks.view(-1, height, width), decoded.classes, decoded.scores
 
 
 @torch.no_grad()

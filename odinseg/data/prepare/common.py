@@ -20,6 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from odinseg.data.classes import LABEL_DIVISOR, benchmark_gt_values
 from odinseg.errors import InputError
 
 PARTIAL = ".partial"
@@ -71,9 +72,9 @@ def write_ints_atomic(path: Path, values: np.ndarray) -> None:
 def write_benchmark_files(out: Path, prefix: str, scene: str, semantic: np.ndarray, instance: np.ndarray) -> None:
     """``OUT/<prefix>_instance/<scene>.txt`` (label * 1000 + instance, 0 = none) and
     ``OUT/<prefix>_semantic/<scene>.txt`` (label), one line per vertex."""
-    if instance.max(initial=0) >= 1000:
-        raise InputError(f"{scene}: instance id {instance.max()} does not fit label*1000+instance")
-    write_ints_atomic(out / f"{prefix}_instance" / f"{scene}.txt", np.where(instance > 0, semantic * 1000 + instance, 0))
+    if instance.max(initial=0) >= LABEL_DIVISOR:
+        raise InputError(f"{scene}: instance id {instance.max()} does not fit label*{LABEL_DIVISOR}+instance")
+    write_ints_atomic(out / f"{prefix}_instance" / f"{scene}.txt", benchmark_gt_values(semantic, instance))
     write_ints_atomic(out / f"{prefix}_semantic" / f"{scene}.txt", semantic)
 
 

@@ -1,9 +1,9 @@
 """The ``odinseg`` command line (also ``python -m odinseg``).
 
-Each subcommand lives next to the code it drives, in a module exposing ``HELP`` (one line),
-``add_arguments(parser)`` and ``run(args) -> int``. Those modules keep their top-level
-imports light (argparse only) so that ``odinseg --help`` stays fast; heavy imports happen
-inside ``run``.
+Each subcommand is one module of this package (``odinseg.cli.<command>``, dashes as
+underscores) exposing ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``.
+Those modules keep their top-level imports light (argparse only) so that ``odinseg --help``
+stays fast; heavy imports happen inside ``run``.
 """
 
 from __future__ import annotations
@@ -16,15 +16,9 @@ from odinseg import __version__
 
 # subcommand -> module implementing it
 COMMANDS: dict[str, str] = {
-    "eval": "odinseg.evaluation.cli",
-    "train": "odinseg.train.cli",
-    "synth": "odinseg.data.synthetic.cli",
-    "segment": "odinseg.inference.cli",
-    "demo": "odinseg.inference.demo",
-    "convert-weights": "odinseg.inference.convert_cli",
-    "coco-export": "odinseg.data.coco_cli",
-    "prepare": "odinseg.data.prepare.cli",
-    "evaluate": "odinseg.inference.evaluate_cli",
+    name: f"odinseg.cli.{name.replace('-', '_')}"
+    for name in ("eval", "train", "synth", "segment", "demo", "convert-weights", "coco-export", "prepare",
+                 "evaluate")
 }
 
 

@@ -198,8 +198,8 @@ def class_names_option(args: argparse.Namespace) -> list[str] | None:
 def check_classes_option(args: argparse.Namespace, checkpoint) -> None:
     """--classes / --classes-file need an open-vocabulary checkpoint; checked before any input
     is read, so a long scene is not read in vain."""
+    from odinseg.checkpoint import class_head_kind
     from odinseg.errors import InputError
-    from odinseg.inference.api import class_head_kind
 
     if args.classes is None and args.classes_file is None:
         return
@@ -300,9 +300,9 @@ def read_input_scene(args: argparse.Namespace, source: Path, options: dict, *, l
 
 
 def run(args: argparse.Namespace) -> int:
+    from odinseg.checkpoint import resolve_checkpoint
     from odinseg.data.formats import detect_format, read_image, read_scene
     from odinseg.errors import InputError
-    from odinseg.inference.api import resolve_checkpoint
     from odinseg.inference.outputs import write_json, write_scene_outputs
 
     check_classes_option(args, resolve_checkpoint(args.checkpoint))  # fails before any reading

@@ -11,9 +11,8 @@ import torch
 
 from odinseg.errors import InputError
 from odinseg.geometry import knn_brute_force
-from odinseg.inference.targets import (
-    estimate_normals,
-    pixel_normals,
+from odinseg.geometry.normals import estimate_normals, pixel_normals
+from odinseg.geometry.sensor_cloud import (
     pixel_to_point,
     sensor_cloud,
     sensor_cloud_reference,

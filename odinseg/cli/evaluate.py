@@ -61,7 +61,7 @@ def _scenes(data, split: str) -> list[str]:
     from odinseg.errors import InputError
 
     if split == "all":  # the scene folders, not gt_instance/, splits/ and other folders beside them
-        from odinseg.train.data import list_scenes
+        from odinseg.data.splits import list_scenes
 
         names = [folder.name for folder in list_scenes(data, "")]
     else:
