@@ -29,12 +29,12 @@ def _scene_gt(folder: Path, scene):
     """GT values of the scene's mesh vertices (label * 1000 + instance, 0 none)."""
     import numpy as np
 
+    from odinseg.evaluation.scene_scores import ground_truth
+
     gt_file = folder.parent / "gt_instance" / f"{folder.name}.txt"
     if gt_file.is_file():
         return np.loadtxt(gt_file, dtype=np.int64)
-    semantic = scene.semantic_points.numpy()
-    instance = scene.instance_points.numpy()
-    return np.where(instance > 0, semantic * 1000 + instance, 0)
+    return ground_truth(scene)[0]
 
 
 def run_scene(folder: Path, segmenter, *, stream: bool = True, offline: bool = True,

@@ -162,6 +162,7 @@ def instance_baselines(scenes, raw_segments, seed: int) -> dict:
     """ScanNet-20 instance AP of the segment oracle (raw FH segments, each to its majority
     instance) and of the plane-removal + clustering + size-classification baseline
     (leave-one-scene-out size prototypes)."""
+    from odinseg.data.classes import benchmark_gt_values
     from odinseg.data.synthetic.stats import (
         instance_features,
         oracle_segment_predictions,
@@ -175,7 +176,7 @@ def instance_baselines(scenes, raw_segments, seed: int) -> dict:
     rng = np.random.default_rng(seed)
     for held, (scene, raw) in enumerate(zip(scenes, raw_segments)):
         semantic, instance = scene.semantic_points.numpy(), scene.instance_points.numpy()
-        gts[scene.scene_id] = np.where(instance > 0, semantic * 1000 + instance, 0)
+        gts[scene.scene_id] = benchmark_gt_values(semantic, instance)
         oracle[scene.scene_id] = oracle_segment_predictions(raw, instance, semantic)
         shapes = np.concatenate([f[1] for i, f in enumerate(features) if i != held])
         labels = np.concatenate([f[2] for i, f in enumerate(features) if i != held])

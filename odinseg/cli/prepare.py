@@ -36,9 +36,6 @@ def run(args: argparse.Namespace) -> int:
     size = size if args.image_size is None else tuple(args.image_size)
     if args.dataset != "scannet" and args.label_tsv is not None:
         raise InputError(f"--label-tsv: only for scannet (the {args.dataset} preparation writes its own)")
-    if args.dataset == "ai2thor" and args.image_size is not None:
-        raise InputError("--image-size: ai2thor keeps the generator's frames (the official intrinsics are tied "
-                         "to them)")
     if args.dataset == "scannet":
         from odinseg.data.prepare.scannet import PrepareOptions, prepare_scannet
 
@@ -57,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         from odinseg.data.prepare.ai2thor import AI2THOROptions, prepare_ai2thor
 
-        summary = prepare_ai2thor(args.raw, args.out, workers=args.workers, options=AI2THOROptions(frame_skip=skip))
+        summary = prepare_ai2thor(args.raw, args.out, workers=args.workers, options=AI2THOROptions(frame_skip=skip, image_size=size))
     print(f"prepared {len(summary['prepared'])} scenes, skipped {len(summary['skipped'])} already "
           f"prepared, into {args.out}")
     unmatched = summary.get("without_frames", [])

@@ -108,42 +108,39 @@ def edge_weights(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | N
 # ---------------------------------------------------------------------------- sequential
 
 
+def _find(parent: list[int], x: int) -> int:
+    """Root of vertex x in the union-find forest ``parent``, halving the path on the way."""
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]
+        x = parent[x]
+    return x
+
+
+def _union(parent: list[int], size: list[int], x: int, y: int) -> int:
+    """Join the components of roots x and y (the larger absorbs the smaller); the new root."""
+    if size[x] < size[y]:
+        x, y = y, x
+    parent[y] = x
+    size[x] += size[y]
+    return x
+
+
 def _merge_loop(parent: list[int], size: list[int], threshold: list[float], a: list[int],
                 b: list[int], w: list[float], k_thresh: float) -> None:
     """FH's merge loop over sorted edges, in place (``threshold`` = Int(C) + k/|C|)."""
-
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
     for i in range(len(a)):
-        x, y = find(a[i]), find(b[i])
+        x, y = _find(parent, a[i]), _find(parent, b[i])
         if x != y and w[i] <= threshold[x] and w[i] <= threshold[y]:
-            if size[x] < size[y]:
-                x, y = y, x
-            parent[y] = x
-            size[x] += size[y]
+            x = _union(parent, size, x, y)
             threshold[x] = w[i] + k_thresh / size[x]
 
 
 def _small_loop(parent: list[int], size: list[int], a: list[int], b: list[int], min_size: int) -> None:
     """ScanNet's pass merging components below ``min_size`` along sorted edges, in place."""
-
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
     for i in range(len(a)):
-        x, y = find(a[i]), find(b[i])
+        x, y = _find(parent, a[i]), _find(parent, b[i])
         if x != y and (size[x] < min_size or size[y] < min_size):
-            if size[x] < size[y]:
-                x, y = y, x
-            parent[y] = x
-            size[x] += size[y]
+            _union(parent, size, x, y)
 
 
 def _roots(parent: list[int]) -> np.ndarray:

@@ -574,6 +574,21 @@ def select_class_rows(
     return source
 
 
+def _detectron2_source(source: Mapping[str, torch.Tensor], target: nn.Module | Mapping[str, torch.Tensor],
+                       backbone: nn.Module | None, prefixes: ModelPrefixes, class_rows: Sequence[int] | None,
+                       *, caller: str) -> tuple[Mapping[str, torch.Tensor], Rename]:
+    """The opening of a detectron2-style conversion (Mask2Former, ODIN): the source with our
+    class rows picked, and the rename of its ``backbone.*`` keys for our backbone (``target``'s,
+    or ``backbone`` when ``target`` is a state dict)."""
+    source = select_class_rows(source, class_rows)
+    if backbone is None:
+        if not isinstance(target, nn.Module):
+            raise InputError(f"{caller}: pass backbone= when target is a state dict")
+        backbone = target.get_submodule(prefixes.backbone.rstrip("."))
+    backbone_source = {k[len("backbone."):]: v for k, v in source.items() if k.startswith("backbone.")}
+    return source, _backbone_rename(backbone_source, backbone)
+
+
 def convert_mask2former(
     source: Mapping[str, torch.Tensor], target: nn.Module | Mapping[str, torch.Tensor],
     *, backbone: nn.Module | None = None, prefixes: ModelPrefixes | None = None,
@@ -588,14 +603,10 @@ def convert_mask2former(
     unless ``class_rows`` picks, for each of our classes, its row in the checkpoint's head.
     """
     prefixes = prefixes or ModelPrefixes()
-    source = select_class_rows(source, class_rows)
-    if backbone is None:
-        if not isinstance(target, nn.Module):
-            raise InputError("convert_mask2former: pass backbone= when target is a state dict")
-        backbone = target.get_submodule(prefixes.backbone.rstrip("."))
-    backbone_source = {k[len("backbone."):]: v for k, v in source.items() if k.startswith("backbone.")}
+    source, backbone_rename = _detectron2_source(source, target, backbone, prefixes, class_rows,
+                                                 caller="convert_mask2former")
     rules = [
-        ("backbone.", prefixes.backbone, _backbone_rename(backbone_source, backbone)),
+        ("backbone.", prefixes.backbone, backbone_rename),
         ("sem_seg_head.pixel_decoder.", prefixes.pixel_decoder, rename_mask2former_pixel_decoder),
         ("sem_seg_head.predictor.", prefixes.mask_decoder, rename_mask2former_predictor),
     ]
@@ -664,13 +675,8 @@ def convert_odin(
     benchmark)`` so that our class i reads the right row of its class head.
     """
     prefixes = prefixes or ModelPrefixes()
-    source = select_class_rows(source, class_rows)
-    if backbone is None:
-        if not isinstance(target, nn.Module):
-            raise InputError("convert_odin: pass backbone= when target is a state dict")
-        backbone = target.get_submodule(prefixes.backbone.rstrip("."))
-    backbone_source = {k[len("backbone."):]: v for k, v in source.items() if k.startswith("backbone.")}
-    backbone_rename = _backbone_rename(backbone_source, backbone)
+    source, backbone_rename = _detectron2_source(source, target, backbone, prefixes, class_rows,
+                                                 caller="convert_odin")
     decoder_prefix = "sem_seg_head.pixel_decoder."
 
     def rename(key: str) -> str | None:

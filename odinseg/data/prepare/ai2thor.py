@@ -37,6 +37,7 @@ from PIL import Image
 from odinseg.data.classes import ai2thor
 from odinseg.data.prepare.common import (
     LABEL_TSV,
+    FrameOptions,
     copy_split_lists,
     finish_partial,
     point_groups,
@@ -58,15 +59,17 @@ _PACK = 1 << 20
 
 
 @dataclass(frozen=True)
-class AI2THOROptions:
-    """frame_skip: keep frames 0, k, 2k, ...; voxel: target-point voxel size in metres."""
+class AI2THOROptions(FrameOptions):
+    """ai2thor frames (:class:`FrameOptions`; they keep the generator's size, which the official
+    intrinsics are tied to); voxel: target-point voxel size in metres."""
 
-    frame_skip: int = 1
     voxel: float = VOXEL
 
     def validate(self) -> None:
-        if int(self.frame_skip) < 1:
-            raise InputError(f"--frame-skip: expected an integer >= 1, got {self.frame_skip}")
+        super().validate()
+        if self.image_size is not None:
+            raise InputError("--image-size: ai2thor keeps the generator's frames (the official intrinsics are "
+                             "tied to them)")
         if not self.voxel > 0:
             raise InputError(f"voxel: expected a size > 0 m, got {self.voxel}")
 

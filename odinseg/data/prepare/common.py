@@ -15,6 +15,7 @@ import os
 import shutil
 import zipfile
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -27,12 +28,21 @@ PARTIAL = ".partial"
 LABEL_TSV = "scannetv2-labels.combined.tsv"
 
 
-def check_frame_options(image_size: Sequence[int], frame_skip: int) -> None:
-    """InputError unless ``frame_skip`` >= 1 and ``image_size`` is (H, W), both >= 8."""
-    if int(frame_skip) < 1:
-        raise InputError(f"--frame-skip: expected an integer >= 1, got {frame_skip}")
-    if len(image_size) != 2 or min(image_size) < 8:
-        raise InputError(f"--image-size: expected H W >= 8, got {image_size}")
+@dataclass(frozen=True)
+class FrameOptions:
+    """The frames a preparation writes: frame_skip: keep frames 0, k, 2k, ...; image_size: (H, W)
+    of colour, depth and labels (None: the release's own size). Each dataset's options derive
+    from this one with its own defaults."""
+
+    frame_skip: int = 1
+    image_size: tuple[int, int] | None = None
+
+    def validate(self) -> None:
+        """InputError unless ``frame_skip`` >= 1 and ``image_size`` is None or (H, W), both >= 8."""
+        if int(self.frame_skip) < 1:
+            raise InputError(f"--frame-skip: expected an integer >= 1, got {self.frame_skip}")
+        if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) < 8):
+            raise InputError(f"--image-size: expected H W >= 8, got {self.image_size}")
 
 
 def resize_nearest(image: np.ndarray, hw: Sequence[int]) -> np.ndarray:

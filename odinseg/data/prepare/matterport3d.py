@@ -49,7 +49,7 @@ from odinseg.data.classes import matterport3d, matterport3d_houses, matterport3d
 from odinseg.data.formats.common import natural_key
 from odinseg.data.prepare.common import (
     LABEL_TSV,
-    check_frame_options,
+    FrameOptions,
     copy_split_lists,
     finish_partial,
     resize_nearest,
@@ -70,14 +70,10 @@ OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
 @dataclass(frozen=True)
-class MatterportOptions:
-    """image_size: (H, W) of the written frames; frame_skip: keep frames 0, k, 2k, ..."""
+class MatterportOptions(FrameOptions):
+    """matterport3d frames (:class:`FrameOptions`) at the official export's size by default."""
 
     image_size: tuple[int, int] = IMAGE_SIZE
-    frame_skip: int = 1
-
-    def validate(self) -> None:
-        check_frame_options(self.image_size, self.frame_skip)
 
 
 class HouseFiles:

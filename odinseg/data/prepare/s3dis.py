@@ -47,7 +47,7 @@ from odinseg.data.classes import S3DIS
 from odinseg.data.formats.common import natural_key
 from odinseg.data.prepare.common import (
     LABEL_TSV,
-    check_frame_options,
+    FrameOptions,
     finish_partial,
     point_groups,
     run_scenes,
@@ -73,14 +73,10 @@ FRAME_NAME = re.compile(r"camera_(?P<uuid>[^_]+)_(?P<room>[^_]+_\d+)_frame_(?P<f
 
 
 @dataclass(frozen=True)
-class S3DISOptions:
-    """image_size: (H, W) of the written frames; frame_skip: keep frames 0, k, 2k, ..."""
+class S3DISOptions(FrameOptions):
+    """s3dis frames (:class:`FrameOptions`) at the official export's size by default."""
 
     image_size: tuple[int, int] = IMAGE_SIZE
-    frame_skip: int = 1
-
-    def validate(self) -> None:
-        check_frame_options(self.image_size, self.frame_skip)
 
 
 def scene_name(area: int, room: str) -> str:

@@ -49,7 +49,7 @@ from PIL import Image
 
 from odinseg.data.prepare.common import (
     LABEL_TSV,
-    check_frame_options,
+    FrameOptions,
     finish_partial,
     resize_nearest,
     run_scenes,
@@ -68,14 +68,11 @@ BENCHMARK_GT = (("gt", "nyu40id"), ("gt200", "id"))
 
 
 @dataclass(frozen=True)
-class PrepareOptions:
-    """frame_skip: keep frames 0, k, 2k, ...; image_size: (H, W) of colour, depth and labels."""
+class PrepareOptions(FrameOptions):
+    """scannet frames (:class:`FrameOptions`) at the official export's size by default."""
 
     frame_skip: int = FRAME_SKIP
     image_size: tuple[int, int] = IMAGE_SIZE
-
-    def validate(self) -> None:
-        check_frame_options(self.image_size, self.frame_skip)
 
 
 def raw_files(folder: Path) -> dict[str, Path | None]:
