@@ -1,4 +1,5 @@
-"""The training loop: data, forward/backward, optimisation, logging, checkpoints, validation.
+"""The training loop: data, forward/backward and optimisation in :class:`Trainer`; logging,
+checkpoints, validation and the time budget in its hooks (:mod:`odinseg.train.hooks`).
 
 Run folder::
 
@@ -53,14 +54,20 @@ from odinseg.train.distributed import (
     DistributedContext,
     GlobalBatchSampler,
     all_reduce_sum,
-    barrier,
     derive_seed,
     init_distributed,
     shutdown_distributed,
     wrap_model,
 )
 from odinseg.train.experiment import ExperimentConfig, build_model_config, resolved
-from odinseg.train.optim import build_optimizer, load_optimizer_state, lr_factor, set_learning_rate
+from odinseg.train.hooks import (
+    CheckpointHook,
+    HookBase,
+    LoggingHook,
+    TimeBudgetHook,
+    ValidationHook,
+)
+from odinseg.train.optim import build_optimizer, load_optimizer_state, set_learning_rate
 from odinseg.train.validation import scene_frames_as_coco, validate, validate_2d
 
 log = logging.getLogger("odinseg.train")
@@ -355,8 +362,9 @@ def train(config: ExperimentConfig, run_dir: str | Path, *, resume: bool = False
     saved = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled(),
              torch.get_num_threads(), torch.backends.cudnn.benchmark, torch.backends.cudnn.deterministic)
     try:
-        return _train(config, run_dir, context, resume=resume, build_model=build_model,
-                      show_progress=show_progress)
+        trainer = Trainer(config, run_dir, context, resume=resume, build_model=build_model)
+        trainer.hooks = default_hooks(trainer, show_progress=show_progress)
+        return trainer.train()
     finally:
         torch.use_deterministic_algorithms(saved[0], warn_only=saved[1])
         torch.set_num_threads(saved[2])
@@ -364,209 +372,229 @@ def train(config: ExperimentConfig, run_dir: str | Path, *, resume: bool = False
         shutdown_distributed()
 
 
-def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext, *, resume: bool,
-           build_model: ModelBuilder, show_progress: bool) -> TrainResult:
-    cfg = config
-    loop = cfg.train
+def _check_config(config: ExperimentConfig) -> None:
+    loop = config.train
     if loop.max_steps < 0 or loop.grad_accum < 1:
         raise InputError(f"train.max_steps / train.grad_accum: expected >= 0 / >= 1, "
                          f"got {loop.max_steps} / {loop.grad_accum}")
     if not loop.max_seconds >= 0:
         raise InputError(f"train.max_seconds: expected >= 0 (0: no time limit), got {loop.max_seconds}")
-    if not 0.0 <= cfg.data.prob_3d <= 1.0:
-        raise InputError(f"config key 'data.prob_3d': expected a probability in [0, 1], got {cfg.data.prob_3d}")
-    if not cfg.data.root:
+    if not 0.0 <= config.data.prob_3d <= 1.0:
+        raise InputError(f"config key 'data.prob_3d': expected a probability in [0, 1], got {config.data.prob_3d}")
+    if not config.data.root:
         raise InputError("data root: not set (pass --data DIR or data.root=DIR)")
-    _configure_torch(cfg, context)
-    device = context.device
-    classes = class_list(cfg.data.classes)
-    train_folders = list_scenes(cfg.data.root, cfg.data.train_split)
-    val_folders = _validation_folders(cfg) if loop.validate else []
 
-    existing = ckpt.latest_checkpoint(run_dir)
-    if existing is not None and not resume:
-        raise InputError(f"run folder {run_dir}: already has checkpoints ({existing.name}); "
-                         "pass --resume to continue it or choose a new --out")
-    seed_everything(derive_seed(loop.seed))  # the same initial weights on every rank
-    open_vocabulary = is_open_vocabulary(build_model_config(cfg, len(classes)))
-    labels = label_sets(cfg, classes, open_vocabulary)
-    model, model_config = build_model(cfg, labels.train_3d)
-    datasets: dict[str, Any] = {}
-    names = {"3d": labels.train_3d.names, "2d": labels.names_2d}
-    if cfg.data.prob_3d > 0:
-        datasets["3d"] = SceneDataset(train_folders, labels.train_3d, cfg.data, cfg.augment)
-    if cfg.data.prob_3d < 1:
-        datasets["2d"] = (CocoImageDataset(cfg.data.coco_train, labels.coco_category_to_class, cfg.augment)
-                          if cfg.data.coco_train else ImageDataset(train_folders, labels.train_3d, cfg.data,
-                                                                   cfg.augment))
-    cfg = resolved(cfg, model_config) if dataclass_like(model_config) else cfg
-    model.to(device)
-    optimizer = build_optimizer(model, cfg.optim)
-    scaler = torch.amp.GradScaler("cuda", enabled=device.type == "cuda" and loop.amp == "fp16")
-    autocast = _autocast_factory(loop.amp, device)
 
-    step, consumed = 0, {"3d": 0, "2d": 0}
-    clock = TrainingClock()
-    checkpoint = ckpt.latest_checkpoint(run_dir) if resume else None
-    if checkpoint is None and loop.init_weights:
-        loaded_names = initialise_from(model, loop.init_weights)
-        log.info("initialised %d tensors from %s", loaded_names, loop.init_weights)
-    if checkpoint is not None:
+@dataclass
+class StepResult:
+    """One optimiser step: its modality, learning rate, gradient norm, loss terms (averaged
+    over micro-batches) and the samples it consumed on all ranks."""
+
+    mode: str
+    lr: float
+    grad_norm: float
+    terms: dict[str, float]
+    samples: int
+
+
+class Trainer:
+    """One run: the model, optimiser, data and state of the loop, and the hooks that do the
+    rest (:mod:`odinseg.train.hooks`: logging, checkpoints, validation, the time budget).
+
+    Constructing it reads the config, builds the model and data, and restores a checkpoint
+    with ``resume``; :meth:`train` runs the loop. State the hooks read and write: ``step``,
+    ``consumed`` (batches per modality), ``clock``, ``stop`` (the time budget is spent),
+    ``last_step`` (a :class:`StepResult`), ``last_checkpoint``, ``last_val``, ``metrics``.
+    """
+
+    def __init__(self, config: ExperimentConfig, run_dir: Path, context: DistributedContext, *, resume: bool,
+                 build_model: ModelBuilder) -> None:
+        _check_config(config)
+        loop = config.train
+        _configure_torch(config, context)
+        self.run_dir, self.context, self.device, self.loop = run_dir, context, context.device, loop
+        self.classes = class_list(config.data.classes)
+        train_folders = list_scenes(config.data.root, config.data.train_split)
+        self.val_folders = _validation_folders(config) if loop.validate else []
+        existing = ckpt.latest_checkpoint(run_dir)
+        if existing is not None and not resume:
+            raise InputError(f"run folder {run_dir}: already has checkpoints ({existing.name}); "
+                             "pass --resume to continue it or choose a new --out")
+        seed_everything(derive_seed(loop.seed))  # the same initial weights on every rank
+        self.model, self.model_config = build_model(config, seen_classes(self.classes, config.data.holdout_classes))
+        self.open_vocabulary = is_open_vocabulary(self.model_config)
+        self.labels = label_sets(config, self.classes, self.open_vocabulary)
+        self.names = {"3d": self.labels.train_3d.names, "2d": self.labels.names_2d}
+        datasets = self._datasets(config, train_folders)
+        self.config = resolved(config, self.model_config) if dataclass_like(self.model_config) else config
+        self.model.to(self.device)
+        self.optimizer = build_optimizer(self.model, self.config.optim)
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.device.type == "cuda" and loop.amp == "fp16")
+        self.autocast = _autocast_factory(loop.amp, self.device)
+
+        self.step, self.consumed, self.clock = 0, {"3d": 0, "2d": 0}, TrainingClock()
+        self.stop = False
+        self.hooks: list[HookBase] = []
+        self.last_step: StepResult | None = None
+        self.last_val: dict[str, float] = {}
+        self.resumed_from = ckpt.latest_checkpoint(run_dir) if resume else None
+        self.last_checkpoint = self.resumed_from
+        if self.resumed_from is None and loop.init_weights:
+            loaded_names = initialise_from(self.model, loop.init_weights)
+            log.info("initialised %d tensors from %s", loaded_names, loop.init_weights)
+        self._loaded = self._restore(config) if self.resumed_from is not None else None
+        if context.is_main:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            ckpt.remove_partial(run_dir)
+            save_config(self.config, run_dir / "config.yaml")
+        self.metrics = MetricsLog(run_dir, enabled=context.is_main, tensorboard=loop.tensorboard)
+        if self.resumed_from is not None:
+            self.metrics.truncate_after(self.step)
+            log.info("resumed from %s at step %d", self.resumed_from, self.step)
+
+        self.net = wrap_model(self.model, context)
+        self.criteria = {mode: SetCriterion(self.config.loss, len(self.names[mode]), world_size=context.world_size,
+                                            all_reduce=all_reduce_sum if context.distributed else None)
+                         for mode in datasets}
+        self.batch_sizes = {"3d": self.config.data.batch_size, "2d": self.config.data.batch_size_2d}  # per rank
+        self.loaders = self._loaders(datasets)
+
+    # ------------------------------------------------------------------ setup
+
+    def _datasets(self, config: ExperimentConfig, train_folders: list[Path]) -> dict[str, Any]:
+        data, labels = config.data, self.labels
+        datasets: dict[str, Any] = {}
+        if data.prob_3d > 0:
+            datasets["3d"] = SceneDataset(train_folders, labels.train_3d, data, config.augment)
+        if data.prob_3d < 1:
+            datasets["2d"] = (CocoImageDataset(data.coco_train, labels.coco_category_to_class, config.augment)
+                              if data.coco_train else ImageDataset(train_folders, labels.train_3d, data,
+                                                                   config.augment))
+        return datasets
+
+    def _loaders(self, datasets: dict[str, Any]) -> dict[str, Any]:
+        data, seed, context = self.config.data, self.loop.seed, self.context
+        loaders = {}
+        for mode, dataset in datasets.items():
+            camera_drop = (data.camera_drop_prob, data.num_frames) if mode == "3d" else (0.0, 0)
+            sampler = GlobalBatchSampler(len(dataset), self.batch_sizes[mode],
+                                         seed=derive_seed(seed, _SAMPLER_3D if mode == "3d" else _SAMPLER_2D),
+                                         rank=context.rank, world_size=context.world_size,
+                                         start=self.consumed[mode], camera_drop=camera_drop)
+            loaders[mode] = _loader(dataset, sampler, data.num_workers, seed)
+        return loaders
+
+    def _restore(self, config: ExperimentConfig) -> ckpt.Checkpoint:
+        """Model, optimiser, scaler, RNG, step, consumed batches and clock of the checkpoint
+        resumed from (the RNG only when the number of processes is unchanged)."""
+        checkpoint = self.resumed_from
         loaded = ckpt.load_checkpoint(checkpoint)
-        ckpt.check_model_state(checkpoint, loaded.model_state, model)
-        model.load_state_dict(loaded.model_state)
+        ckpt.check_model_state(checkpoint, loaded.model_state, self.model)
+        self.model.load_state_dict(loaded.model_state)
         try:
-            load_optimizer_state(optimizer, loaded.tensors["optimizer"])
+            load_optimizer_state(self.optimizer, loaded.tensors["optimizer"])
         except (ValueError, KeyError) as error:
             raise InputError(f"checkpoint {checkpoint}: optimizer state does not fit this model ({error})") from None
         if loaded.state.get("scaler"):
-            scaler.load_state_dict(loaded.state["scaler"])
-        if context.world_size == loaded.state.get("world_size", 1):
+            self.scaler.load_state_dict(loaded.state["scaler"])
+        if self.context.world_size == loaded.state.get("world_size", 1):
             set_rng_state(loaded.tensors["rng"], loaded.state["rng"])
-        step = loaded.step
-        consumed = dict(loaded.state["consumed"])
-        clock = TrainingClock(**loaded.state.get("clock", {}))
-        changed = _changed_keys(loaded.state.get("config", {}), config_to_dict(cfg))
+        self.step = loaded.step
+        self.consumed = dict(loaded.state["consumed"])
+        self.clock = TrainingClock(**loaded.state.get("clock", {}))
+        changed = _changed_keys(loaded.state.get("config", {}), config_to_dict(self.config))
         if changed:
             log.warning("resuming with a changed config: %s", ", ".join(changed[:10]))
-    if context.is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        ckpt.remove_partial(run_dir)
-        save_config(cfg, run_dir / "config.yaml")
-    metrics = MetricsLog(run_dir, enabled=context.is_main, tensorboard=loop.tensorboard)
-    if checkpoint is not None:
-        metrics.truncate_after(step)
-        log.info("resumed from %s at step %d", checkpoint, step)
+        return loaded
 
-    net = wrap_model(model, context)
-    criteria = {mode: SetCriterion(cfg.loss, len(names[mode]), world_size=context.world_size,
-                                   all_reduce=all_reduce_sum if context.distributed else None)
-                for mode in datasets}
-    validate_2d_run = cfg.data.val_2d if cfg.data.val_2d is not None else "2d" in datasets
-    val_2d_set = _validation_2d_set(cfg, classes, val_folders, open_vocabulary) \
-        if loop.validate and validate_2d_run else None
+    # ------------------------------------------------------------------ the loop
 
-    loaders: dict[str, Any] = {}
-    batch_sizes = {"3d": cfg.data.batch_size, "2d": cfg.data.batch_size_2d}  # per rank: scenes / images
-    for mode, dataset in datasets.items():
-        camera_drop = (cfg.data.camera_drop_prob, cfg.data.num_frames) if mode == "3d" else (0.0, 0)
-        sampler = GlobalBatchSampler(len(dataset), batch_sizes[mode],
-                                     seed=derive_seed(loop.seed, _SAMPLER_3D if mode == "3d" else _SAMPLER_2D),
-                                     rank=context.rank, world_size=context.world_size, start=consumed[mode],
-                                     camera_drop=camera_drop)
-        loaders[mode] = _loader(dataset, sampler, cfg.data.num_workers, loop.seed)
+    def train(self) -> TrainResult:
+        if self._loaded is not None:
+            for hook in self.hooks:
+                hook.on_resume(self, self._loaded)
+            self._loaded = None
+        for hook in self.hooks:
+            hook.before_train(self)
+        self.model.train()
+        while self.step < self.loop.max_steps and not self.stop:
+            for hook in self.hooks:
+                hook.before_step(self)
+            self.clock.start()
+            self.last_step = self.run_step()
+            self.step += 1
+            self.clock.stop()
+            for hook in self.hooks:
+                hook.after_step(self)
+        for hook in self.hooks:
+            hook.after_train(self)
+        if self.context.is_main:
+            plot_curves(self.metrics.path, self.run_dir / "curves.png")
+        self.metrics.close()
+        return TrainResult(run_dir=self.run_dir, step=self.step, last_checkpoint=self.last_checkpoint,
+                           metrics=self.last_val)
 
-    def save(at_step: int) -> Path | None:
-        path = None
-        if context.is_main:
-            tensors, state = rng_state()
-            # the schedule is a pure function of the step (odinseg.train.optim.lr_factor)
-            state_json = {"step": at_step, "consumed": consumed, "world_size": context.world_size,
-                          "scheduler": {"step": at_step, "lr_factor": lr_factor(at_step, cfg.optim)},
-                          "scaler": scaler.state_dict() if scaler.is_enabled() else None,
-                          "clock": dataclasses.asdict(clock), "rng": state, "config": config_to_dict(cfg)}
-            path = ckpt.save_checkpoint(run_dir, at_step, model_state=model.state_dict(),
-                                        model_config=config_to_dict(model_config), classes=labels.train_3d.to_json(),
-                                        tensors={"optimizer": optimizer.state_dict(), "rng": tensors},
-                                        state=state_json, keep_last=loop.keep_checkpoints)
-        barrier()
-        return path
-
-    def run_validation(at_step: int) -> dict[str, float]:
-        started = time.perf_counter()
-        results = validate(model, val_folders, classes, cfg, device, autocast, context,
-                           class_names=classes.names if open_vocabulary else None,
-                           holdout=cfg.data.holdout_classes) if val_folders else {}
-        if val_2d_set is not None:
-            results.update(validate_2d(model, val_2d_set.gt, val_2d_set.images, val_2d_set.category_ids,
-                                       device, autocast, context, class_names=val_2d_set.class_names,
-                                       ignore_classes=val_2d_set.ignore_classes))
-        if context.is_main:
-            metrics.write({"step": at_step, **results, **clock.record(),
-                           "val_seconds": time.perf_counter() - started})
-            log.info("step %d validation: %s", at_step,
-                     ", ".join(f"{k.removeprefix('val/')} {v:.3f}" for k, v in results.items()))
-        return results
-
-    from tqdm import tqdm
-
-    progress = tqdm(total=loop.max_steps, initial=step, desc="train", unit="step", dynamic_ncols=True,
-                    disable=not (context.is_main and show_progress))
-    model.train()
-    last_checkpoint = checkpoint
-    last_val: dict[str, float] = {}
-    window_start, window_samples = time.perf_counter(), 0
-
-    def out_of_time() -> bool:
-        spent = clock.spent(loop.max_seconds, loop.budget_clock)
-        if context.distributed and loop.max_seconds > 0:  # every rank stops at the same step
-            flag = torch.tensor([float(spent)], device=device)
-            all_reduce_sum(flag)
-            spent = flag.item() > 0
-        return spent
-
-    budget_spent = out_of_time()
-    while step < loop.max_steps and not budget_spent:
-        clock.start()
+    def run_step(self) -> StepResult:
+        """One optimiser step over ``train.grad_accum`` micro-batches of one modality."""
+        loop, context, optimizer = self.loop, self.context, self.optimizer
         # Everything random in this step derives from (seed, step, rank).
-        seed_everything(derive_seed(loop.seed, _STEP_RNG, step, context.rank))
-        modality_rng = np.random.default_rng(derive_seed(loop.seed, _MODALITY_RNG, step))
-        mode = "3d" if "2d" not in loaders or ("3d" in loaders and modality_rng.random() < cfg.data.prob_3d) else "2d"
-        lr = set_learning_rate(optimizer, step, cfg.optim)
+        seed_everything(derive_seed(loop.seed, _STEP_RNG, self.step, context.rank))
+        modality_rng = np.random.default_rng(derive_seed(loop.seed, _MODALITY_RNG, self.step))
+        mode = "3d" if "2d" not in self.loaders or ("3d" in self.loaders
+                                                    and modality_rng.random() < self.config.data.prob_3d) else "2d"
+        lr = set_learning_rate(optimizer, self.step, self.config.optim)
         terms: dict[str, float] = {}
+        samples = 0
         for micro in range(loop.grad_accum):
-            batch: TrainBatch = next(loaders[mode])
-            consumed[mode] += 1
-            batch = batch.to(device)
+            batch: TrainBatch = next(self.loaders[mode])
+            self.consumed[mode] += 1
+            batch = batch.to(self.device)
             sync = micro == loop.grad_accum - 1 or not context.distributed
-            with (nullcontext() if sync else net.no_sync()), autocast(), fast_knn(loop.fast_knn):
-                output = net(batch.inputs, class_names=list(names[mode])) if open_vocabulary else net(batch.inputs)
-                losses = criteria[mode](output, batch.targets, batch.seeds)
-            scaler.scale(losses.loss / loop.grad_accum).backward()
-            window_samples += len(batch.seeds) * context.world_size
+            with (nullcontext() if sync else self.net.no_sync()), self.autocast(), fast_knn(loop.fast_knn):
+                output = (self.net(batch.inputs, class_names=list(self.names[mode])) if self.open_vocabulary
+                          else self.net(batch.inputs))
+                losses = self.criteria[mode](output, batch.targets, batch.seeds)
+            self.scaler.scale(losses.loss / loop.grad_accum).backward()
+            samples += len(batch.seeds) * context.world_size
             for key, value in losses.terms.items():
                 terms[key] = terms.get(key, 0.0) + value / loop.grad_accum
         if not math.isfinite(terms["loss"]):
-            raise RuntimeError(f"step {step}: loss is {terms['loss']} (training diverged; lower optim.lr "
+            raise RuntimeError(f"step {self.step}: loss is {terms['loss']} (training diverged; lower optim.lr "
                                "or resume from an earlier checkpoint)")
-        scaler.unscale_(optimizer)
+        self.scaler.unscale_(optimizer)
         params = [p for group in optimizer.param_groups for p in group["params"]]
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip_norm if cfg.optim.grad_clip_norm > 0
-                                                   else float("inf"))
-        scaler.step(optimizer)
-        scaler.update()
+        clip = self.config.optim.grad_clip_norm
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, clip if clip > 0 else float("inf"))
+        self.scaler.step(optimizer)
+        self.scaler.update()
         optimizer.zero_grad(set_to_none=True)
-        step += 1
-        clock.stop()
-        budget_spent = out_of_time()
-        progress.update(1)
+        return StepResult(mode=mode, lr=lr, grad_norm=float(grad_norm), terms=terms, samples=samples)
 
-        if step % loop.log_every == 0 or step == loop.max_steps or budget_spent:
-            elapsed = max(time.perf_counter() - window_start, 1e-9)
-            record = {"step": step, "mode": mode, "lr": lr, "grad_norm": float(grad_norm), **terms,
-                      "samples_per_s": window_samples / elapsed, **clock.record(),
-                      "samples": {mode: count * batch_sizes[mode] * context.world_size
-                                  for mode, count in consumed.items()}}
-            if device.type == "cuda":
-                record["max_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
-            metrics.write(record)
-            progress.set_postfix(loss=f"{terms['loss']:.3f}", rate=f"{window_samples / elapsed:.2f}/s")
-            window_start, window_samples = time.perf_counter(), 0
-        if loop.checkpoint_every > 0 and step % loop.checkpoint_every == 0 and step < loop.max_steps \
-                and not budget_spent:
-            last_checkpoint = save(step) or last_checkpoint
-        if loop.val_every > 0 and step % loop.val_every == 0 and step < loop.max_steps \
-                and not budget_spent:
-            last_val = run_validation(step)
-    progress.close()
-    if checkpoint is None or step > checkpoint_step(checkpoint):
-        last_checkpoint = save(step) or last_checkpoint
-    if val_folders or val_2d_set is not None:
-        last_val = run_validation(step)
-    if context.is_main:
-        plot_curves(metrics.path, run_dir / "curves.png")
-    metrics.close()
-    return TrainResult(run_dir=run_dir, step=step, last_checkpoint=last_checkpoint, metrics=last_val)
+
+def default_hooks(trainer: Trainer, *, show_progress: bool = True) -> list[HookBase]:
+    """The hooks of a run, in order: time budget, logging, checkpoints, validation."""
+    return [TimeBudgetHook(), LoggingHook(show_progress), CheckpointHook(), validation_hook(trainer)]
+
+
+def validation_hook(trainer: Trainer) -> ValidationHook:
+    """The validation passes a run's config asks for: 3D on the validation scenes, 2D on
+    ``data.coco_val`` or frames of those scenes (``data.val_2d``; default: when training in 2D)."""
+    cfg, classes, context = trainer.config, trainer.classes, trainer.context
+    validate_3d = validate_2d_pass = None
+    if trainer.val_folders:
+        def validate_3d(t: Trainer) -> dict[str, float]:
+            return validate(t.model, t.val_folders, classes, cfg, t.device, t.autocast, context,
+                            class_names=classes.names if t.open_vocabulary else None,
+                            holdout=cfg.data.holdout_classes)
+    run_2d = cfg.data.val_2d if cfg.data.val_2d is not None else "2d" in trainer.loaders
+    val_2d_set = (_validation_2d_set(cfg, classes, trainer.val_folders, trainer.open_vocabulary)
+                  if trainer.loop.validate and run_2d else None)
+    if val_2d_set is not None:
+        def validate_2d_pass(t: Trainer) -> dict[str, float]:
+            return validate_2d(t.model, val_2d_set.gt, val_2d_set.images, val_2d_set.category_ids, t.device,
+                               t.autocast, context, class_names=val_2d_set.class_names,
+                               ignore_classes=val_2d_set.ignore_classes)
+    return ValidationHook(validate_3d, validate_2d_pass)
 
 
 def _changed_keys(old: Any, new: Any, prefix: str = "") -> list[str]:
@@ -575,10 +603,6 @@ def _changed_keys(old: Any, new: Any, prefix: str = "") -> list[str]:
         keys = sorted(set(old) | set(new))
         return [k for key in keys for k in _changed_keys(old.get(key), new.get(key), f"{prefix}{key}.")]
     return [] if old == new else [prefix.rstrip(".")]
-
-
-def checkpoint_step(path: Path) -> int:
-    return int(path.name.removeprefix("step_"))
 
 
 def dataclass_like(value: Any) -> bool:
