@@ -5,7 +5,7 @@
 .yaml, eval mode, instance inference) on a 60x84 image padded to 64x96, with every official
 weight filled by ``fixtures/mask2former_harness/seeded_weights.py`` (how it was made:
 tests/fixtures/README.md, "Mask2Former COCO instance parity"). The same seeded state dict goes
-through our conversion (``convert_cli.convert_checkpoint``, what the command runs, and the
+through our conversion (``odinseg.checkpoint.convert_checkpoint``, what the command runs, and the
 command itself once); our model must reproduce the class and mask logits of all 10 decoder
 outputs and the final instances in fp32: floats to 1e-4, classes and masks exactly.
 """

@@ -2,7 +2,7 @@
 fixtures"): the official meta-architecture with its R50 ScanNet config ran once, with seeded
 weights (tests/official_weights.py), in 3D mode on a 3-view posed RGB-D scene with depth holes,
 an empty view and a padded size, and in 2D mode on one padded image. The same weights go
-through our ``convert-weights`` path (``convert_cli.convert_checkpoint``: odin_r50, ScanNet-20,
+through our ``convert-weights`` path (``odinseg.checkpoint.convert_checkpoint``: odin_r50, ScanNet-20,
 ODIN's class order, official token mode set automatically) and our model must reproduce, in
 fp32, the class logits and mask logits of all 10 decoder outputs (max abs difference <= 1e-4)
 and the official final instances (masks, classes exactly; scores <= 1e-4) and semantics, both
