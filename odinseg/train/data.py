@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -76,6 +77,9 @@ class DataConfig:
     val_max_frames: int | None = None  # frames per validation scene (evenly spaced; None: all)
     val_max_scenes: int | None = None
     val_target_radius: float = 0.0  # > 0: score only vertices this close to what the views see
+    # > 0: repeat-factor sampling of the training scenes (repeat_factors): scenes holding a class
+    # that fewer than this share of scenes hold are drawn more often (0: each scene once)
+    repeat_threshold: float = 0.0
 
 
 @dataclass
@@ -154,6 +158,43 @@ def list_scenes(root: str | Path, split: str) -> list[Path]:
     if not folders:
         raise InputError(f"data root {base}: no scene folders (expected <scene>/color, <scene>/pose, ...)")
     return folders
+
+
+def scene_classes(folder: Path, classes: ClassList, label_column: str = "nyu40id") -> set[int]:
+    """Class ids of ``classes`` that the annotated instances of scene ``folder`` carry."""
+    import json
+
+    from odinseg.data.scannet import _find_label_tsv, aggregation_path, read_label_tsv
+
+    path = aggregation_path(folder)
+    try:
+        groups = json.loads(path.read_text(encoding="utf-8"))["segGroups"]
+    except (OSError, ValueError, KeyError) as error:
+        raise InputError(f"{path}: expected a ScanNet aggregation file with segGroups ({error})") from None
+    labels = read_label_tsv(_find_label_tsv(folder, None), label_column)
+    known = set(classes.ids)
+    return {labels[g["label"]] for g in groups if labels.get(g["label"]) in known}
+
+
+def repeat_factors(scene_class_sets: list[set[int]], threshold: float) -> np.ndarray:
+    """LVIS repeat-factor sampling (Gupta et al., 2019) over scenes: with f(c) the share of
+    scenes holding class c, r(c) = max(1, sqrt(threshold / f(c))), and a scene's factor is the
+    largest r(c) of its classes (1 for a scene without any) -> [S]."""
+    if not 0.0 < threshold <= 1.0:
+        raise InputError(f"data.repeat_threshold: expected a share in (0, 1] (0 turns it off), got {threshold}")
+    num_scenes = len(scene_class_sets)
+    counts: dict[int, int] = collections.Counter(c for found in scene_class_sets for c in found)
+    class_factor = {c: max(1.0, math.sqrt(threshold / (n / num_scenes))) for c, n in counts.items()}
+    return np.array([max((class_factor[c] for c in found), default=1.0) for found in scene_class_sets])
+
+
+def repeated_scenes(folders: list[Path], factors: np.ndarray, seed: int) -> list[Path]:
+    """Each scene floor(r) times, and once more with probability r - floor(r) (one draw per
+    ``seed``, as detectron2's RepeatFactorTrainingSampler draws per epoch)."""
+    rng = np.random.default_rng(seed)
+    extra = rng.random(len(folders)) < factors - np.floor(factors)
+    repeats = np.floor(factors).astype(np.int64) + extra
+    return [folder for folder, n in zip(folders, repeats) for _ in range(int(n))]
 
 
 def has_split(root: str | Path, split: str) -> bool:

@@ -54,6 +54,10 @@ class LoopConfig:
     validate: bool = True
     tensorboard: bool = True  # when the tensorboard package is installed
     init_weights: str = ""  # fresh runs: start from this checkpoint folder / .safetensors (by name)
+    # > 0: keep an exponential moving average of the weights (odinseg.train.ema); checkpoints
+    # then hold the average as their model (validation and export use it) and the raw weights
+    # for resuming
+    ema_decay: float = 0.0
 
 
 @dataclass

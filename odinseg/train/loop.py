@@ -48,6 +48,9 @@ from odinseg.train.data import (
     collate,
     has_split,
     list_scenes,
+    repeat_factors,
+    repeated_scenes,
+    scene_classes,
     seen_classes,
 )
 from odinseg.train.distributed import (
@@ -60,6 +63,7 @@ from odinseg.train.distributed import (
     shutdown_distributed,
     wrap_model,
 )
+from odinseg.train.ema import WeightAverage
 from odinseg.train.experiment import ExperimentConfig, build_model_config, resolved
 from odinseg.train.optim import build_optimizer, load_optimizer_state, lr_factor, set_learning_rate
 from odinseg.train.validation import scene_frames_as_coco, validate, validate_2d
@@ -67,7 +71,7 @@ from odinseg.train.validation import scene_frames_as_coco, validate, validate_2d
 log = logging.getLogger("odinseg.train")
 
 # Seed-stream tags (derive_seed's first key after the run seed).
-_STEP_RNG, _MODALITY_RNG, _SAMPLER_3D, _SAMPLER_2D, _WORKER_RNG = 11, 12, 13, 14, 15
+_STEP_RNG, _MODALITY_RNG, _SAMPLER_3D, _SAMPLER_2D, _WORKER_RNG, _REPEAT_RNG = 11, 12, 13, 14, 15, 16
 
 ModelBuilder = Callable[[ExperimentConfig, ClassList], tuple[torch.nn.Module, Any]]
 
@@ -382,6 +386,12 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
     device = context.device
     classes = class_list(cfg.data.classes)
     train_folders = list_scenes(cfg.data.root, cfg.data.train_split)
+    if cfg.data.repeat_threshold > 0:
+        factors = repeat_factors([scene_classes(f, classes, cfg.data.label_column) for f in train_folders],
+                                 cfg.data.repeat_threshold)
+        train_folders = repeated_scenes(train_folders, factors, derive_seed(loop.seed, _REPEAT_RNG))
+        log.info("repeat-factor sampling: %d training scenes as %d (largest factor %.2f)",
+                 len(factors), len(train_folders), float(factors.max()))
     val_folders = _validation_folders(cfg) if loop.validate else []
 
     existing = ckpt.latest_checkpoint(run_dir)
@@ -412,10 +422,18 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
     if checkpoint is None and loop.init_weights:
         loaded_names = initialise_from(model, loop.init_weights)
         log.info("initialised %d tensors from %s", loaded_names, loop.init_weights)
+    average = WeightAverage(model, loop.ema_decay) if loop.ema_decay > 0 else None
     if checkpoint is not None:
         loaded = ckpt.load_checkpoint(checkpoint)
         ckpt.check_model_state(checkpoint, loaded.model_state, model)
-        model.load_state_dict(loaded.model_state)
+        # with a weight average the checkpoint's model is the average; the raw weights go apart
+        raw_weights = loaded.tensors.get("train_model")
+        if average is not None and raw_weights is None:
+            raise InputError(f"checkpoint {checkpoint}: written without train.ema_decay; resume it "
+                             "with train.ema_decay=0 or start a new run from it (train.init_weights)")
+        model.load_state_dict(raw_weights if raw_weights is not None else loaded.model_state)
+        if average is not None:
+            average.load(loaded.model_state, loaded.state.get("ema_updates", 0))
         try:
             load_optimizer_state(optimizer, loaded.tensors["optimizer"])
         except (ValueError, KeyError) as error:
@@ -466,14 +484,23 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
                           "scheduler": {"step": at_step, "lr_factor": lr_factor(at_step, cfg.optim)},
                           "scaler": scaler.state_dict() if scaler.is_enabled() else None,
                           "clock": dataclasses.asdict(clock), "rng": state, "config": config_to_dict(cfg)}
-            path = ckpt.save_checkpoint(run_dir, at_step, model_state=model.state_dict(),
+            extra = {}
+            model_state = model.state_dict()
+            if average is not None:
+                extra, model_state = {"train_model": model_state}, average.state_dict(model)
+                state_json["ema_updates"] = average.updates
+            path = ckpt.save_checkpoint(run_dir, at_step, model_state=model_state,
                                         model_config=config_to_dict(model_config), classes=labels.train_3d.to_json(),
-                                        tensors={"optimizer": optimizer.state_dict(), "rng": tensors},
+                                        tensors={"optimizer": optimizer.state_dict(), "rng": tensors, **extra},
                                         state=state_json, keep_last=loop.keep_checkpoints)
         barrier()
         return path
 
     def run_validation(at_step: int) -> dict[str, float]:
+        with average.applied(model) if average is not None else nullcontext():
+            return validation_pass(at_step)
+
+    def validation_pass(at_step: int) -> dict[str, float]:
         started = time.perf_counter()
         results = validate(model, val_folders, classes, cfg, device, autocast, context,
                            class_names=classes.names if open_vocabulary else None,
@@ -537,6 +564,8 @@ def _train(config: ExperimentConfig, run_dir: Path, context: DistributedContext,
         scaler.step(optimizer)
         scaler.update()
         optimizer.zero_grad(set_to_none=True)
+        if average is not None:
+            average.update(model)
         step += 1
         clock.stop()
         budget_spent = out_of_time()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 
 HELP = "write a labelled synthetic RGB-D dataset (procedural rooms) in ScanNet layout"
 
@@ -39,6 +40,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="labelled objects per room besides walls and floor (default 8 25)")
     parser.add_argument("--val-fraction", type=float, default=0.2,
                         help="share of scenes (the last ones) in splits/val.txt (default 0.2)")
+    parser.add_argument("--test-fraction", type=float, default=0.0,
+                        help="share of scenes (the last ones, after val) in splits/test.txt (default 0)")
+    parser.add_argument("--balance", action="store_true",
+                        help="class-balanced rooms: the six room types in turn, each room holding "
+                             "every class its type can hold (class_counts.json counts them)")
+    parser.add_argument("--min-per-class", type=int, default=0, metavar="M",
+                        help="with --balance: refuse splits that cannot hold M instances of every "
+                             "class (6 scenes per instance; default 0: no minimum)")
     parser.add_argument("--color-format", choices=("png", "jpg"), default="png",
                         help="colour image format (default png, lossless)")
     parser.add_argument("--ceiling", action="store_true", help="close the rooms with a ceiling (void label)")
@@ -62,7 +71,8 @@ def config_from_args(args: argparse.Namespace):
             for name, value in settings:
                 setattr(sensor, name, value)
     layout = LayoutConfig(room_size=tuple(args.room_size), min_objects=args.objects[0],
-                          max_objects=args.objects[1], ceiling=args.ceiling, clutter=not args.no_clutter)
+                          max_objects=args.objects[1], ceiling=args.ceiling, clutter=not args.no_clutter,
+                          balance=args.balance)
     config = SynthConfig(num_frames=args.frames, height=args.height, width=args.width,
                          frame_stride=args.frame_stride, point_spacing=args.spacing,
                          layout=layout, sensor=sensor)
@@ -79,6 +89,22 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     out = write_dataset(args.out, args.scenes, args.seed, config, workers=args.workers,
                         color_format=args.color_format, val_fraction=args.val_fraction,
+                        test_fraction=args.test_fraction, min_per_class=args.min_per_class,
                         stats=args.stats, overwrite=args.overwrite, progress=not args.no_progress)
     print(f"wrote {args.scenes} scene(s) to {out}")
+    print(class_count_table(json.loads((out / "class_counts.json").read_text(encoding="utf-8"))))
     return 0
+
+
+def class_count_table(record: dict) -> str:
+    """Instances per class (rows) and split (columns), as class_counts.json holds them."""
+    splits = record["splits"]
+    names = list(next(iter(splits.values()))["instances"])
+    width = max(len(n) for n in names)
+    head = f"{'instances':<{width}} " + " ".join(f"{s:>6}" for s in splits)
+    rows = [head, f"{'scenes':<{width}} " + " ".join(f"{v['scenes']:>6}" for v in splits.values())]
+    for name in names:
+        rows.append(f"{name:<{width}} " + " ".join(f"{v['instances'][name]:>6}" for v in splits.values()))
+    for split, classes in record.get("below_minimum", {}).items():
+        rows.append(f"below the minimum of {record['min_per_class']} in {split}: {', '.join(classes)}")
+    return "\n".join(rows)

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from odinseg.data.synthetic.layout import Layout, LayoutConfig, generate_layout
+from odinseg.data.synthetic.layout import Layout, LayoutConfig, balanced_room_type, generate_layout
 from odinseg.data.synthetic.pointcloud import build_point_cloud
 from odinseg.data.synthetic.render import render_view
 from odinseg.data.synthetic.sensor import (
@@ -107,7 +107,8 @@ def generate(index: int, seed: int, config: SynthConfig | None = None, progress=
     streams = np.random.SeedSequence([int(seed), int(index)]).spawn(6)
     rng_layout, rng_path, rng_cloud, rng_color, rng_depth, rng_pose = (
         np.random.default_rng(s) for s in streams)
-    layout = generate_layout(rng_layout, config.layout)
+    room_type = balanced_room_type(index) if config.layout.balance else None
+    layout = generate_layout(rng_layout, config.layout, room_type)
     stride = int(config.frame_stride)
     num_poses = int(config.num_frames) * stride
     true_all = handheld_trajectory(layout, num_poses, rng_path, config.trajectory)

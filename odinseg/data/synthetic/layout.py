@@ -24,6 +24,20 @@ from odinseg.data.synthetic.appearance import Material, slot_material
 
 CLASS_ID: dict[str, int] = {name: label for label, name in SCANNET20.items()}
 ROOM_TYPES = ("bedroom", "living", "office", "kitchen", "bathroom", "conference")
+# What a balanced room of each type holds besides SHELL_CLASSES: every labelled class its recipe
+# can place. Bathrooms and kitchens hold the classes no other room does (toilet, bathtub, shower
+# curtain, counter, refrigerator), so cycling the types spreads them over every split.
+SHELL_CLASSES = ("wall", "floor", "door", "window", "curtain", "picture")
+ROOM_CLASSES: dict[str, tuple[str, ...]] = {
+    "bedroom": ("bed", "otherfurniture", "cabinet", "desk", "chair", "bookshelf"),
+    "living": ("sofa", "table", "cabinet", "bookshelf", "chair"),
+    "office": ("desk", "chair", "cabinet", "bookshelf", "table"),
+    "kitchen": ("counter", "sink", "refrigerator", "cabinet", "table", "chair"),
+    "bathroom": ("bathtub", "shower curtain", "toilet", "sink"),
+    "conference": ("table", "chair", "cabinet"),
+}
+# A balanced room is re-drawn (from the same stream) until it holds all its classes.
+BALANCE_ATTEMPTS = 40
 WALL_THICKNESS = 0.1
 # Touching within this (m) is not an overlap.
 _TOLERANCE = 1e-6
@@ -121,6 +135,8 @@ class LayoutConfig:
     objects_per_m2: float = 0.75
     ceiling: bool = False
     clutter: bool = True
+    # every class the room type can hold (ROOM_CLASSES) is placed; see balanced_room_type
+    balance: bool = False
 
 
 # ------------------------------------------------------------------------ object builders
@@ -592,6 +608,16 @@ class _Builder:
         self.next_instance = 1
         self.next_group = 0
 
+    # -- random choices that decide which classes a room holds
+    def chance(self, p: float) -> bool:
+        """``rng.random() < p``, always true in a balanced room; the draw is made either way, so
+        an unbalanced room is drawn as it always was."""
+        return bool(self.rng.random() < p) or self.config.balance
+
+    def at_least_one(self, count: int) -> int:
+        """``count``, raised to 1 in a balanced room."""
+        return max(count, 1) if self.config.balance else count
+
     # -- geometry helpers
     def wall_length(self, wall: int) -> float:
         return float(self.size[0] if wall % 2 == 0 else self.size[1])
@@ -847,7 +873,7 @@ def _bathroom(b: _Builder) -> None:
         if not b.free(box):
             continue
         b.add(tub, "bathtub", x, y, yaw)
-        if rng.random() < 0.85:
+        if b.chance(0.85):
             bottom = tub.height + rng.uniform(0.02, 0.15)
             top = min(float(b.size[2]) - 0.1, rng.uniform(1.85, 2.05))
             curtain = build_shower_curtain(rng, tub.width - 0.02, top - bottom)
@@ -861,7 +887,7 @@ def _bathroom(b: _Builder) -> None:
     sink = build_sink(rng)
     _against_wall(b, sink, "sink", z0=rng.uniform(0.62, 0.72) if sink.height < 0.5 else 0.0,
                   floor_object=sink.height > 0.5)
-    if rng.random() < 0.6:
+    if b.chance(0.6):
         _against_wall(b, build_cabinet(rng), "cabinet")
     if rng.random() < 0.3:
         _wall_cabinets(b)
@@ -871,14 +897,14 @@ def _kitchen(b: _Builder) -> None:
     rng = b.rng
     counter = build_counter(rng, min(rng.uniform(1.2, 3.0), float(b.size.min()) - 0.7))
     index = _against_wall(b, counter, "counter")
-    if index is not None and rng.random() < 0.8:
+    if index is not None and b.chance(0.8):
         x, y, hx, hy, yaw, _, z1 = b.objects[index].box
         sink = build_kitchen_sink(rng)
         c, s = math.cos(yaw), math.sin(yaw)
         along = rng.uniform(-hx + sink.width / 2 + 0.05, hx - sink.width / 2 - 0.05) \
             if hx * 2 > sink.width + 0.1 else 0.0
         b.add(sink, "sink", x + c * along, y + s * along, yaw, z1)
-    if rng.random() < 0.8:
+    if b.chance(0.8):
         _against_wall(b, build_refrigerator(rng), "refrigerator")
     height, depth = rng.uniform(0.6, 0.9), rng.uniform(0.4, 0.6)
     _row_against_wall(b, [build_cabinet(rng, height, depth) for _ in range(int(rng.integers(2, 5)))],
@@ -906,7 +932,7 @@ def _bedroom(b: _Builder) -> None:
         x, y, hx, hy, yaw = b.objects[bed].box[:5]
         c, s = math.cos(yaw), math.sin(yaw)
         for side in (-1, 1):
-            if rng.random() < 0.6:
+            if b.chance(0.6):
                 stand = build_otherfurniture(rng)
                 gap = 0.0 if rng.random() < 0.5 else rng.uniform(0.02, 0.1)
                 along = side * (hx + gap + stand.width / 2)
@@ -914,11 +940,11 @@ def _bedroom(b: _Builder) -> None:
                 sx, sy = x + c * along - s * off, y + s * along + c * off
                 if b.free(b.box_of(stand, sx, sy, yaw)):
                     b.add(stand, "otherfurniture", sx, sy, yaw)
-    if rng.random() < 0.7:
+    if b.chance(0.7):
         _against_wall(b, build_cabinet(rng, rng.uniform(1.6, 2.0)), "cabinet")
-    if rng.random() < 0.5:
+    if b.chance(0.5):
         _desk_with_chair(b)
-    if rng.random() < 0.4:
+    if b.chance(0.4):
         _against_wall(b, build_bookshelf(rng), "bookshelf")
 
 
@@ -950,12 +976,12 @@ def _living(b: _Builder) -> None:
             b.add(table, "table", tx, ty, yaw)
     if rng.random() < 0.5:
         _free_standing(b, build_sofa(rng), "sofa")
-    if rng.random() < 0.6:
+    if b.chance(0.6):
         _against_wall(b, build_cabinet(rng, rng.uniform(0.45, 0.7)), "cabinet")
-    if rng.random() < 0.6:
+    if b.chance(0.6):
         _row_against_wall(b, [build_bookshelf(rng, rng.uniform(1.6, 2.0))
                               for _ in range(int(rng.integers(1, 3)))], "bookshelf")
-    for _ in range(int(rng.integers(0, 3))):
+    for _ in range(b.at_least_one(int(rng.integers(0, 3)))):
         _free_standing(b, build_chair(rng), "chair")
 
 
@@ -986,14 +1012,14 @@ def _office(b: _Builder) -> None:
         _desk_row(b)
     for _ in range(int(rng.integers(1, 3))):
         _desk_with_chair(b)
-    if rng.random() < 0.7:
+    if b.chance(0.7):
         height = rng.uniform(0.7, 1.4)
         _row_against_wall(b, [build_cabinet(rng, height, 0.5) for _ in range(int(rng.integers(2, 4)))],
                           "cabinet")
-    if rng.random() < 0.6:
+    if b.chance(0.6):
         _row_against_wall(b, [build_bookshelf(rng, rng.uniform(1.5, 2.0))
                               for _ in range(int(rng.integers(1, 4)))], "bookshelf")
-    if rng.random() < 0.5:
+    if b.chance(0.5):
         table = _free_standing(b, build_table(rng), "table")
         if table is not None:
             _chairs_around(b, table, int(rng.integers(2, 5)))
@@ -1009,7 +1035,7 @@ def _conference(b: _Builder) -> None:
     if rng.random() < 0.7:
         template = build_chair(rng)
         _row_against_wall(b, [template] * int(rng.integers(2, 6)), "chair", jitter=0.08)
-    if rng.random() < 0.5:
+    if b.chance(0.5):
         _against_wall(b, build_cabinet(rng), "cabinet")
 
 
@@ -1114,12 +1140,42 @@ def _room_shell(b: _Builder) -> None:
         b.objects.append(obj)
 
 
+def balanced_room_type(index: int) -> str:
+    """The room type of scene ``index`` in a balanced dataset: the types in turn, so any six
+    consecutive scenes (any split of six or more) hold one room of each type."""
+    return ROOM_TYPES[int(index) % len(ROOM_TYPES)]
+
+
+def required_classes(room_type: str) -> frozenset[str]:
+    """The classes a balanced room of ``room_type`` holds."""
+    return frozenset(SHELL_CLASSES + ROOM_CLASSES[room_type])
+
+
 def generate_layout(rng: np.random.Generator, config: LayoutConfig | None = None,
                     room_type: str | None = None) -> Layout:
-    """A random furnished room (see the module docstring)."""
+    """A random furnished room (see the module docstring). With ``config.balance`` the room
+    holds every class of ``required_classes(room_type)``: it is drawn again until it does (a
+    placement can fail in a small room), keeping the fullest of ``BALANCE_ATTEMPTS`` draws."""
     config = config or LayoutConfig()
     if room_type is None:
         room_type = ROOM_TYPES[int(rng.choice(len(ROOM_TYPES), p=[0.22, 0.2, 0.2, 0.14, 0.12, 0.12]))]
+    if room_type not in ROOM_CLASSES:
+        raise ValueError(f"room type: expected one of {', '.join(ROOM_TYPES)}, got {room_type!r}")
+    if not config.balance:
+        return _furnished_room(rng, config, room_type)
+    required = required_classes(room_type)
+    best, best_missing = None, None
+    for _ in range(BALANCE_ATTEMPTS):
+        layout = _furnished_room(rng, config, room_type)
+        missing = len(required - {o.label for o in layout.objects})
+        if best is None or missing < best_missing:
+            best, best_missing = layout, missing
+        if missing == 0:
+            break
+    return best
+
+
+def _furnished_room(rng: np.random.Generator, config: LayoutConfig, room_type: str) -> Layout:
     lo, hi = config.room_size
     if room_type == "bathroom":
         hi = min(hi, max(lo, 4.5))
@@ -1133,9 +1189,9 @@ def generate_layout(rng: np.random.Generator, config: LayoutConfig | None = None
     if rng.random() < 0.25:
         _door(b)
     for _ in range(int(rng.integers(1, 3))):
-        _window_with_curtains(b, curtains=rng.random() < 0.6)
+        _window_with_curtains(b, curtains=b.chance(0.6))
     _RECIPES[room_type](b)
-    _pictures(b, int(rng.integers(0, 3)))
+    _pictures(b, b.at_least_one(int(rng.integers(0, 3))))
 
     def count() -> int:
         return sum(1 for o in b.objects[num_shell:] if o.semantic)
