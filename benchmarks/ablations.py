@@ -2,7 +2,7 @@
 
     python benchmarks/ablations.py --out runs/ablations [--config configs/odin_tiny_synthetic.yaml]
         [--variants full none ...] [--seeds 0 1 2] [--steps N] [--parallel 2] [--set key=value ...]
-    python benchmarks/ablations.py --report      # figure + README table from the results JSON
+    python benchmarks/ablations.py --report      # figure + docs/ablations.md table from the results JSON
 
 Variants (DESIGN.md "Ablation switches"; ``VARIANTS`` holds each one's config overrides, applied
 after the ``--set`` overrides shared by all). As in the paper, whose full model starts from a
@@ -51,7 +51,7 @@ the evaluation's wall time for ``full_views_<V>`` rows; ``views`` the test views
 rewritten after every finished run with every row evaluated so far; ``--collect`` rewrites
 it from the run folders without running anything (e.g. while a grid runs elsewhere).
 ``--report`` draws ``docs/ablations.png`` (means over seeds with 95% percentile-bootstrap
-intervals) and rewrites the README table between the ``ablations-table`` markers.
+intervals) and rewrites the table of docs/ablations.md between the ``ablations-table`` markers.
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ from odinseg.errors import InputError  # noqa: E402
 DEFAULT_CONFIG = ROOT / "configs" / "odin_tiny_synthetic.yaml"
 DEFAULT_JSON = ROOT / "benchmarks" / "results" / "ablations.json"
 DEFAULT_FIGURE = ROOT / "docs" / "ablations.png"
-DEFAULT_README = ROOT / "README.md"
+DEFAULT_README = ROOT / "docs" / "ablations.md"
 DEFAULT_VIEWS = (1, 3, 5, 10, 25)
 METRICS = ("mAP", "AP50", "AP25", "mIoU")
 ROW_KEYS = ("variant", "seed", "steps", "mAP", "AP50", "AP25", "mIoU", "wall_s", "views", "label")
