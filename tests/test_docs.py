@@ -255,3 +255,17 @@ def test_the_checker_catches_mistakes(tmp_path):
         ROOT = saved
     assert len(problems) == 2 and "#nope" in problems[0] and "missing.md" in problems[1], problems
     assert page_commands(page) == ["odinseg eval --task instance --pred P --gt G --bogus"]
+
+
+def test_code_cites_existing_doc_sections():
+    """Docstrings cite ``docs/<page>.md#<anchor>``: the page and its heading must exist."""
+    cite = re.compile(r"\b(docs/[\w.-]+\.md)(?:#([\w-]+))?")
+    problems = []
+    for path in sorted((ROOT / "odinseg").rglob("*.py")):
+        for page, anchor in cite.findall(path.read_text(encoding="utf-8")):
+            target = ROOT / page
+            if not target.is_file():
+                problems.append(f"{path.relative_to(ROOT)}: cites {page}, which does not exist")
+            elif anchor and anchor not in anchors(target):
+                problems.append(f"{path.relative_to(ROOT)}: cites {page}#{anchor}, no such heading")
+    assert not problems, "\n".join(problems)
