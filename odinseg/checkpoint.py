@@ -1,4 +1,4 @@
-"""The checkpoint folder writer (DESIGN.md section 5), shared by training tools, weight
+"""The checkpoint folder writer (docs/design.md#checkpoints), shared by training tools, weight
 conversion and export: ``model.safetensors`` + ``config.yaml`` + ``classes.json``.
 
 It sits at the package root, below both ``odinseg.model`` and ``odinseg.inference``, so

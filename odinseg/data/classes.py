@@ -1,4 +1,4 @@
-"""Label spaces. NYU40 ids are used everywhere (DESIGN.md section 5).
+"""Label spaces. NYU40 ids are used everywhere (docs/design.md#label-spaces).
 
 These are facts transcribed from the ScanNet benchmark: the 20 semantic classes of
 ScanNet-20 (``VALID_CLASS_IDS`` of the benchmark scripts) and its 18 instance classes (the

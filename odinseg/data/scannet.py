@@ -1,6 +1,6 @@
 """ScanNet export layout: read a scene folder into a :class:`Scene`, write one back.
 
-Layout of ``<scene>/`` (DESIGN.md section 2; ``<i>`` = integer frame number)::
+Layout of ``<scene>/`` (docs/design.md#data-on-disk; ``<i>`` = integer frame number)::
 
     color/<i>.jpg|.png          colour, any size
     depth/<i>.png               uint16, depth_scale units per metre (1000: millimetres)

@@ -1,6 +1,6 @@
 """3D instance AP exactly as ScanNet's ``evaluate_semantic_instance.py`` computes it.
 
-The protocol (DESIGN.md section 3): ground truth value ``v`` per vertex (instance id ``v``,
+The protocol (docs/design.md#evaluation-protocol): ground truth value ``v`` per vertex (instance id ``v``,
 class ``v // 1000``); predictions and GT under 100 vertices are dropped; for every class and
 IoU threshold the GT instances, in ascending id order, greedily take the first unused
 prediction (file order) with IoU strictly above the threshold, further matches of a taken GT
@@ -395,7 +395,7 @@ def evaluate_instances(preds: Mapping, gts: Mapping, benchmark: Benchmark, *,
                        backend: str = "fast") -> dict:
     """ScanNet instance AP. ``gts[scene] = int [M]`` (class*1000+instance per vertex),
     ``preds[scene] = list of (mask bool [M], label_id, score)``. Returns the script's dict
-    (DESIGN.md section 5 keys); NaN for classes without GT."""
+    (docs/design.md#benchmark-files keys); NaN for classes without GT."""
     evaluator = InstanceEvaluator(benchmark, backend=backend)
     for scene_id in check_scene_sets(preds, gts):
         gt = _as_numpy(gts[scene_id])

@@ -1,4 +1,4 @@
-"""The public ScanNet benchmark file formats (DESIGN.md section 5), written and read.
+"""The public ScanNet benchmark file formats (docs/design.md#benchmark-files), written and read.
 
 Instance predictions: ``P/<scene>.txt`` with one line per instance,
 ``pred_mask/<scene>_<k>.txt <label_id> <score>``, and each mask file one 0/1 per mesh

@@ -246,7 +246,7 @@ def felzenszwalb_graph(num_vertices: int, a: np.ndarray, b: np.ndarray, weights:
 def segment_points(points, normals, colors=None, *, k_thresh: float = 0.01, min_size: int = 20,
                    num_neighbors: int = 6, max_edge_length: float | None = None,
                    color_weight: float = 1.0, edges=None, method: str = "contracted"):
-    """Superpoints of a point cloud: FH on its kNN graph (DESIGN.md "Segments").
+    """Superpoints of a point cloud: FH on its kNN graph (docs/design.md#segments).
 
     points: [M,3]; normals: [M,3] (normalised here; zero or non-finite rows are an error);
     colors: [M,3] uint8 (0-255) or floating in [0, 1], or None (normal weights only);

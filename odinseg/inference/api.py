@@ -433,7 +433,7 @@ def build_model(folder_or_preset: str | Path | None = None):
 
 def load_model(folder_or_preset: str | Path | None = None, *, device: str | torch.device = "cpu",
                class_names: Sequence[str] | None = None, **options) -> Segmenter:
-    """A :class:`Segmenter` for a checkpoint folder (DESIGN.md section 5: model.safetensors,
+    """A :class:`Segmenter` for a checkpoint folder (docs/design.md#checkpoints: model.safetensors,
     config.yaml, classes.json), a preset name (``"odin_tiny"``..., random weights) or, with
     None, the shipped model. ``class_names``: the label set of an open-vocabulary model (see
     :class:`Segmenter`). ``options`` are :class:`SegmenterConfig` fields; they override

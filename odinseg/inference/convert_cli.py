@@ -5,7 +5,7 @@ unpickler for detectron2 ``.pkl`` files), converts with ``odinseg.model.convert`
 ``model.safetensors`` + ``config.yaml`` + ``classes.json`` (``--format backbone`` writes one
 safetensors file for ``BackboneConfig.weights``). Prints what was loaded, missing, dropped.
 A model converted from official ODIN weights gets ``token_mode: official`` in its config.yaml
-(the official token, inpainting, padding and frame semantics; README "Token modes"), so it
+(the official token, inpainting, padding and frame semantics; docs/model.md#token-modes-ours-and-the-official-semantics), so it
 reproduces the official outputs; Mask2Former (2D) starting points keep our default. A
 Mask2Former COCO checkpoint into ``--preset mask2former_r50`` (2D only, COCO classes) is the
 official model itself. :func:`convert_checkpoint` is the conversion without the files.

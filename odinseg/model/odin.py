@@ -1,6 +1,6 @@
 """ODIN: one model for 2D images and posed multi-view RGB-D scenes (Jain et al., CVPR 2024).
 
-Data flow (DESIGN.md section 1), 3D mode on a :class:`SceneBatch`:
+Data flow (docs/design.md#the-model), 3D mode on a :class:`SceneBatch`:
 ImageNet normalisation and padding to a multiple of 32 -> backbone res2..res5 with a
 cross-view fusion block after res3, res4 and res5 (``backbone_fusion``) -> deformable pixel
 decoder over strides 32/16/8 -> one 3D layer per scale (``decoder_fusion``) -> the stride-4
@@ -71,7 +71,7 @@ class ODINConfig:
     size_divisibility: images are padded (bottom/right) to a multiple of this.
     pixel_mean / pixel_std: ImageNet statistics in 0-255 RGB, applied inside the model.
     class_head: "linear" (closed vocabulary) or "text" (open vocabulary, odinseg.model.open_vocab).
-    token_mode: which sensor pixels become 3D tokens, in which frame (README "Token modes").
+    token_mode: which sensor pixels become 3D tokens, in which frame (docs/model.md#token-modes-ours-and-the-official-semantics).
         "valid" (ours, the default): only pixels with a depth reading, in the internal frame
         (origin snapped to 16 cm); the others keep their 2D feature. "official" (the official
         code's semantics, set by ``convert-weights --format odin``): depth holes are inpainted

@@ -1,4 +1,4 @@
-"""The open-vocabulary class head (DESIGN.md 1.7) and the class-head choice of ODINConfig.
+"""The open-vocabulary class head (docs/design.md#open-vocabulary-head) and the class-head choice of ODINConfig.
 
 ``ClassHeadConfig.kind``: "linear" (closed vocabulary, Linear(d, C+1)) or "text": the class
 names are encoded as a prompt by a frozen text encoder (:mod:`odinseg.model.text`), the

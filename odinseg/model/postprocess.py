@@ -1,4 +1,4 @@
-"""From one scene's (or image's) final logits to instances and a semantic map (DESIGN.md "Inference").
+"""From one scene's (or image's) final logits to instances and a semantic map (docs/design.md#postprocess).
 
 Instances: softmax over C+1 classes, the no-object column dropped (and any ignored class
 columns, e.g. wall/floor for ScanNet-20 instances); the top-k (k = Q by default) of the

@@ -1,9 +1,9 @@
 """Model presets: the paper's ODIN-R50 and ODIN-SwinB, and the CPU-sized ``odin_tiny``.
 
 Each returns an :class:`ODINConfig` (override fields with ``odinseg.config.apply_overrides``).
-Paper defaults (DESIGN.md section 1): d = 256, 3D fusion 2/6/2 layers after res3/res4/res5
+Paper defaults (docs/design.md#presets): d = 256, 3D fusion 2/6/2 layers after res3/res4/res5
 and one per pixel-decoder scale, 6 deformable layers (8 heads, 4 points, FFN 1024), 9
-decoder layers with 100 queries and FFN 2048. ``odin_tiny`` (DESIGN.md section 6) is the
+decoder layers with 100 queries and FFN 2048. ``odin_tiny`` (docs/design.md#working-at-cpu-scale) is the
 shipped demo / test model: ResNet-18 (or MobileNetV2), d = 96, fusion 1/2/1, 3 deformable
 layers, 6 decoder layers, 50 queries; it is meant for 120x160 input (``TINY_IMAGE_SIZE``).
 ``mask2former_r50`` is Mask2Former's COCO instance model (2D only), the target of

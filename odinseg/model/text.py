@@ -1,4 +1,4 @@
-"""Class prompts and the frozen text encoder of the open-vocabulary head (DESIGN.md 1.7).
+"""Class prompts and the frozen text encoder of the open-vocabulary head (docs/design.md#open-vocabulary-head).
 
 The class names of a label set are cleaned (underscores -> spaces, lowercase, stripped) and
 joined with ". " into one detection prompt, ``"__background__"`` last (its logit is the

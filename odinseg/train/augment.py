@@ -1,4 +1,4 @@
-"""Training augmentations (DESIGN.md section 1, "Data per sample").
+"""Training augmentations (docs/design.md#training).
 
 Per frame: colour jitter (brightness, contrast, saturation 0.4, hue 0.1, in random order,
 p = 0.8; torchvision ColorJitter semantics); with p = 0.5 a resize by a random scale in
@@ -271,7 +271,7 @@ def restrict_targets(scene: Scene, radius: float, stride: int = 4) -> Scene:
 
 
 def augment_scene(scene: Scene, config: AugmentConfig, rng: np.random.Generator) -> Scene:
-    """Frame augmentations, target restriction, then the 3D transform (DESIGN.md section 1)."""
+    """Frame augmentations, target restriction, then the 3D transform (docs/design.md#training)."""
     scene = augment_views(scene, config, rng)
     scene = restrict_targets(scene, config.target_radius, config.target_stride)
     if config.augment_3d and scene.points is not None:

@@ -1,6 +1,6 @@
 """Training checkpoints: written atomically, verified on load, resumable bit-exactly.
 
-Layout (DESIGN.md section 5): ``RUN/checkpoints/step_<N>/`` holds
+Layout (docs/design.md#checkpoints): ``RUN/checkpoints/step_<N>/`` holds
 
 - ``model.safetensors``, ``config.yaml`` (the model config), ``classes.json``: the inference
   checkpoint that ``odinseg.load_model`` reads;

@@ -111,7 +111,7 @@ def _majority_masks(members: torch.Tensor, groups: torch.Tensor, num_groups: int
 def token_masks(point_instance: torch.Tensor, point_to_token: torch.Tensor, num_tokens: int,
                 num_instances: int, *, point_to_voxel: torch.Tensor | None = None,
                 voxel_to_token: torch.Tensor | None = None) -> torch.Tensor:
-    """Ground-truth token masks from per-point instances (DESIGN.md section 1 item 5).
+    """Ground-truth token masks from per-point instances (docs/design.md#segments).
 
     With the 2 cm target voxels (``point_to_voxel [M]``, ``voxel_to_token [Tv]``): a voxel
     belongs to instance g when more than half of its points do, and a token (segment) when

@@ -1,6 +1,6 @@
 """Training data: 3D samples of consecutive frames, 2D samples of single frames, collation.
 
-A 3D sample (DESIGN.md section 1, "Data per sample") is F frames of one scene from a random
+A 3D sample (docs/design.md#training) is F frames of one scene from a random
 start at a random stride of 1..max_stride, wrapping at the end; the batch's camera-drop count
 then keeps n of them (without replacement, in temporal order). Views are augmented, the mesh
 targets restricted to what the views see and the 3D transform applied

@@ -1,5 +1,5 @@
-"""The ScanNet export layout (``intrinsic/`` with ``color/ depth/ pose/``): DESIGN.md section
-2 and :func:`odinseg.data.scannet.read_scannet_scene`; its mesh, when present, gives the
+"""The ScanNet export layout (``intrinsic/`` with ``color/ depth/ pose/``): docs/design.md#data-on-disk
+and :func:`odinseg.data.scannet.read_scannet_scene`; its mesh, when present, gives the
 target points (``load_mesh``)."""
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """What every ``odinseg prepare`` dataset shares: the scene runner (worker processes, a
 progress bar, resume, failures named and skipped), atomic writes, and the files of the
-ScanNet-style layout that training and evaluation read (DESIGN.md section 2).
+ScanNet-style layout that training and evaluation read (docs/design.md#data-on-disk).
 
 A scene is written into ``OUT/.partial/<scene>`` and renamed into place last, after its
 ground-truth files (each written to a temporary name and renamed): a finished scene is

@@ -11,7 +11,7 @@ Input (``RAW/scans/<scene>/`` and ``RAW/scans_test/<scene>/``, or ``RAW/<scene>/
     RAW/scannetv2-labels.combined.tsv     raw category -> id, nyu40id (needed with labels)
     RAW/scannetv2_{train,val,test}.txt    optional split lists (ScanNet's Tasks/Benchmark)
 
-Output, as DESIGN.md section 2 (``odinseg.data.read_scannet_scene`` and training read it)::
+Output, as docs/design.md#data-on-disk (``odinseg.data.read_scannet_scene`` and training read it)::
 
     OUT/<scene>/color/<i>.png, depth/<i>.png (uint16 mm), pose/<i>.txt, intrinsic/*.txt,
         label-filt/<i>.png, instance-filt/<i>.png (from the zips), mesh, segs, aggregation

@@ -1,5 +1,5 @@
-"""Calibration statistics of a labelled scene (DESIGN.md section 6, "Synthetic benchmark
-calibration"), computed from an ``odinseg.data.Scene`` alone, so they apply to any dataset
+"""Calibration statistics of a labelled scene (docs/design.md#working-at-cpu-scale;
+docs/synthetic.md#calibration), computed from an ``odinseg.data.Scene`` alone, so they apply to any dataset
 read back from disk as well as to freshly generated scenes.
 
 - ``instance_views``: per object instance, the views showing at least ``min_pixels`` of it,
