@@ -21,7 +21,7 @@ neither memory nor time).
   baseline V.
 
 Cost: about 15 model passes of 8 views for ours plus the baselines' views; a few minutes on
-two free cores (measured figures and load: README, "Long scans and streaming").
+two free cores (measured figures and load: docs/outputs.md#long-scans-and-streaming).
 """
 
 from __future__ import annotations

@@ -271,7 +271,7 @@ def write_r3d(room: Room, path: Path, *, color_scale: int = 2) -> Path:
 
 
 def write_plain(room: Room, folder: Path, *, depth_scale: float = 1000.0) -> Path:
-    """odinseg's plain layout (README "Segment your own data"): intrinsics.txt, color/<name>.png,
+    """odinseg's plain layout (docs/formats.md#plain-layout): intrinsics.txt, color/<name>.png,
     depth/<name>.png (uint16, depth_scale per metre), pose/<name>.txt (4x4 camera-to-world)."""
     folder.mkdir(parents=True, exist_ok=True)
     np.savetxt(folder / "intrinsics.txt", room.K)
@@ -304,7 +304,7 @@ def cast_room(pose: np.ndarray, K: np.ndarray, hw) -> np.ndarray:
 
 def write_plain_unregistered(room: Room, folder: Path, K_color: np.ndarray, color_hw, color_from_depth: np.ndarray
                              ) -> Path:
-    """The plain layout with colour from a second camera (README: color_intrinsics.txt, and
+    """The plain layout with colour from a second camera (docs/formats.md#plain-layout: color_intrinsics.txt, and
     depth_to_color.txt taking depth-camera points to colour-camera points): the colour images
     are rendered from that camera, painting :func:`room_colour` on the walls."""
     write_plain(room, folder)

@@ -1,5 +1,5 @@
 """Bad input to ``odinseg segment``: each case is one line on stderr naming the culprit, a
-non-zero exit, and nothing written to OUT (the README's table of cases)."""
+non-zero exit, and nothing written to OUT (the table of cases in docs/formats.md#bad-input)."""
 
 from __future__ import annotations
 
