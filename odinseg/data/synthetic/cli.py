@@ -34,10 +34,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="scenes generated in parallel processes (default 1)")
     parser.add_argument("--spacing", type=float, default=0.02, metavar="M",
                         help="target point cloud spacing in metres (default 0.02)")
-    parser.add_argument("--room-size", type=float, nargs=2, default=(3.0, 8.0), metavar=("MIN", "MAX"),
-                        help="room side lengths in metres (default 3 8)")
-    parser.add_argument("--objects", type=int, nargs=2, default=(8, 25), metavar=("MIN", "MAX"),
-                        help="labelled objects per room besides walls and floor (default 8 25)")
+    parser.add_argument("--family", choices=("room", "apartment"), default="room",
+                        help="scene family (default room): 'room' is one furnished room scanned along "
+                             "a handheld loop; 'apartment' is 2-4 rooms joined by doorways, with "
+                             "partitions and tall free-standing shelves, scanned along a close sweep "
+                             "through the rooms with a narrow field of view, so that most objects are "
+                             "never more than half visible in one frame (docs/synthetic.md#scene-families)")
+    parser.add_argument("--fov", type=float, default=None, metavar="DEG",
+                        help="horizontal field of view in degrees (default: ScanNet's intrinsics, "
+                             "about 58, for rooms; 45 for apartments)")
+    parser.add_argument("--room-size", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
+                        help="room side lengths in metres (default 3 8; apartments: each room's, "
+                             "default 3.2 5)")
+    parser.add_argument("--objects", type=int, nargs=2, default=None, metavar=("MIN", "MAX"),
+                        help="labelled objects per room besides walls and floor (default 8 25; "
+                             "apartments 5 10 per room)")
     parser.add_argument("--val-fraction", type=float, default=0.2,
                         help="share of scenes (the last ones) in splits/val.txt (default 0.2)")
     parser.add_argument("--test-fraction", type=float, default=0.0,
@@ -70,12 +81,24 @@ def config_from_args(args: argparse.Namespace):
         if getattr(args, flag.lstrip("-").replace("-", "_")):
             for name, value in settings:
                 setattr(sensor, name, value)
-    layout = LayoutConfig(room_size=tuple(args.room_size), min_objects=args.objects[0],
-                          max_objects=args.objects[1], ceiling=args.ceiling, clutter=not args.no_clutter,
+    from odinseg.data.synthetic.apartment import ApartmentConfig
+
+    family = getattr(args, "family", "room")
+    room_size, objects = getattr(args, "room_size", None), getattr(args, "objects", None)
+    apartment = ApartmentConfig()
+    if family == "apartment":
+        if room_size is not None:
+            apartment.room_size = tuple(room_size)
+        if objects is not None:
+            apartment.objects_per_room = tuple(objects)
+        room_size, objects = None, None
+    layout = LayoutConfig(room_size=tuple(room_size or (3.0, 8.0)), min_objects=(objects or (8, 25))[0],
+                          max_objects=(objects or (8, 25))[1], ceiling=args.ceiling, clutter=not args.no_clutter,
                           balance=args.balance)
     config = SynthConfig(num_frames=args.frames, height=args.height, width=args.width,
                          frame_stride=args.frame_stride, point_spacing=args.spacing,
-                         layout=layout, sensor=sensor)
+                         layout=layout, sensor=sensor, family=family, fov=getattr(args, "fov", None),
+                         apartment=apartment)
     config.validate()
     return config
 

@@ -7,10 +7,12 @@ effect off changes nothing else (same room, path, cloud and segments).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from odinseg.data.synthetic.apartment import ApartmentConfig, generate_apartment, sweep_trajectory
 from odinseg.data.synthetic.layout import Layout, LayoutConfig, balanced_room_type, generate_layout
 from odinseg.data.synthetic.pointcloud import build_point_cloud
 from odinseg.data.synthetic.render import render_view
@@ -28,6 +30,9 @@ from odinseg.geometry.superpoints import SuperpointConfig, segment_points
 # ScanNet's colour intrinsics at 640x480 (about 58 degrees horizontal field of view).
 SCANNET_FOCAL = 577.870605
 SCANNET_SIZE = (480, 640)
+FAMILIES = ("room", "apartment")
+# the apartment family's default horizontal field of view (degrees; ScanNet's is about 58)
+APARTMENT_FOV = 45.0
 
 
 @dataclass
@@ -44,6 +49,19 @@ class SynthConfig:
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)
     superpoints: SuperpointConfig = field(default_factory=SuperpointConfig)
+    # scene family (docs/synthetic.md#scene-families): "room" (one room, handheld loop) or
+    # "apartment" (multi-room apartments, occluders, close sweep; ``apartment`` settings)
+    family: str = "room"
+    # horizontal field of view in degrees (principal point and aspect as ScanNet's); None:
+    # the family's default (room: ScanNet's intrinsics exactly, apartment: APARTMENT_FOV)
+    fov: float | None = None
+    apartment: ApartmentConfig = field(default_factory=ApartmentConfig)
+
+    def horizontal_fov(self) -> float | None:
+        """The field of view the views are rendered with (None: ScanNet's intrinsics)."""
+        if self.fov is not None:
+            return float(self.fov)
+        return APARTMENT_FOV if self.family == "apartment" else None
 
     def validate(self) -> None:
         """Raise InputError naming the first bad setting."""
@@ -62,14 +80,27 @@ class SynthConfig:
         if not 0 < self.layout.min_objects <= self.layout.max_objects:
             raise InputError(f"objects: expected 0 < min <= max, got {self.layout.min_objects}-"
                              f"{self.layout.max_objects}")
+        if self.family not in FAMILIES:
+            raise InputError(f"family: expected one of {', '.join(FAMILIES)}, got {self.family!r}")
+        if self.fov is not None and not 10.0 <= float(self.fov) <= 120.0:
+            raise InputError(f"fov: expected a horizontal field of view of 10-120 degrees, got {self.fov}")
+        if self.family == "apartment":
+            self.apartment.validate()
 
 
-def scannet_intrinsics(height: int, width: int) -> np.ndarray:
-    """ScanNet's pinhole K scaled to (height, width), pixel centres at integers [3,3]."""
+def scannet_intrinsics(height: int, width: int, fov: float | None = None) -> np.ndarray:
+    """ScanNet's pinhole K scaled to (height, width), pixel centres at integers [3,3]; with
+    ``fov`` (horizontal, degrees) the focal length is set to give it (square pixels as
+    ScanNet's), the principal point stays."""
     sy, sx = height / SCANNET_SIZE[0], width / SCANNET_SIZE[1]
-    return np.array([[SCANNET_FOCAL * sx, 0.0, (319.5 + 0.5) * sx - 0.5],
-                     [0.0, SCANNET_FOCAL * sy, (239.5 + 0.5) * sy - 0.5],
-                     [0.0, 0.0, 1.0]])
+    K = np.array([[SCANNET_FOCAL * sx, 0.0, (319.5 + 0.5) * sx - 0.5],
+                  [0.0, SCANNET_FOCAL * sy, (239.5 + 0.5) * sy - 0.5],
+                  [0.0, 0.0, 1.0]])
+    if fov is not None:
+        scale = (width / 2) / math.tan(math.radians(float(fov)) / 2) / K[0, 0]
+        K[0, 0] *= scale
+        K[1, 1] *= scale
+    return K
 
 
 def scene_name(index: int) -> str:
@@ -108,15 +139,19 @@ def generate(index: int, seed: int, config: SynthConfig | None = None, progress=
     rng_layout, rng_path, rng_cloud, rng_color, rng_depth, rng_pose = (
         np.random.default_rng(s) for s in streams)
     room_type = balanced_room_type(index) if config.layout.balance else None
-    layout = generate_layout(rng_layout, config.layout, room_type)
     stride = int(config.frame_stride)
     num_poses = int(config.num_frames) * stride
-    true_all = handheld_trajectory(layout, num_poses, rng_path, config.trajectory)
+    if config.family == "apartment":
+        layout = generate_apartment(rng_layout, config.layout, config.apartment, room_type)
+        true_all = sweep_trajectory(layout, num_poses, rng_path, config.apartment)
+    else:
+        layout = generate_layout(rng_layout, config.layout, room_type)
+        true_all = handheld_trajectory(layout, num_poses, rng_path, config.trajectory)
     written_all = perturb_poses(true_all, rng_pose, config.sensor)
     frame_ids = list(range(0, num_poses, stride))
     true_poses, written = true_all[frame_ids], written_all[frame_ids]
     height, width = int(config.height), int(config.width)
-    K = scannet_intrinsics(height, width)
+    K = scannet_intrinsics(height, width, config.horizontal_fov())
     exposure, balance = frame_gains(rng_color, len(frame_ids), config.sensor)
     rgb = np.zeros((len(frame_ids), height, width, 3), np.uint8)
     depth = np.zeros((len(frame_ids), height, width), np.float32)

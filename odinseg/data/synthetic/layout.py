@@ -58,6 +58,9 @@ class Primitive:
     material: Material
     texture_offset: np.ndarray
     faces: tuple[bool, ...] = (True,) * 6
+    # a wall inside the room box (apartment partitions, walls between rooms): rendered and
+    # sampled like any object, not one of the room box's shell slabs
+    interior: bool = False
 
     def to_local(self, points: np.ndarray) -> np.ndarray:
         """World points [N,3] -> this primitive's frame (centre at the origin)."""
@@ -108,6 +111,10 @@ class Layout:
     objects: list[SceneObject]
     light: np.ndarray
     ambient: float
+    # apartments (odinseg.data.synthetic.apartment): per room {"box": (x0, y0, x1, y1),
+    # "type"}; doorways {"center": (x, y), "normal": axis 0/1, "width", "height", "rooms": (a, b)}
+    rooms: list[dict] = field(default_factory=list)
+    doorways: list[dict] = field(default_factory=list)
 
     @property
     def num_instances(self) -> int:
@@ -605,6 +612,8 @@ class _Builder:
         self.primitives: list[Primitive] = []
         self.objects: list[SceneObject] = []
         self.keep_out: list[tuple] = []  # free space in front of doors
+        self.solid: list[tuple] = []  # boxes no object may overlap (partitions, doorways)
+        self.outer_walls: tuple[int, ...] = (0, 1, 2, 3)  # walls that may hold windows
         self.next_instance = 1
         self.next_group = 0
 
@@ -647,6 +656,9 @@ class _Builder:
             if index in ignore or obj.label in ("wall", "floor", "ceiling"):
                 continue
             if boxes_overlap(box, obj.box):
+                return False
+        for zone in self.solid:
+            if boxes_overlap(box, zone):
                 return False
         if floor_object:
             for zone in self.keep_out:
@@ -829,7 +841,7 @@ def _window_with_curtains(b: _Builder, curtains: bool) -> None:
         sill = lz - 0.1 - built.height
     if sill < 0.3:
         return
-    index = _against_wall(b, built, "window", z0=sill, floor_object=False)
+    index = _against_wall(b, built, "window", z0=sill, floor_object=False, walls=b.outer_walls)
     if index is None or not curtains:
         return
     x, y, hx, hy, yaw = b.objects[index].box[:5]

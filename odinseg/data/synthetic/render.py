@@ -169,7 +169,7 @@ def shell_primitives(layout: Layout) -> dict[int, int]:
     primitive index (the wall/floor/ceiling slab whose inner face it is)."""
     faces = {}
     for p, prim in enumerate(layout.primitives):
-        if layout.objects[prim.object_index].label in ("wall", "floor", "ceiling"):
+        if layout.objects[prim.object_index].label in ("wall", "floor", "ceiling") and not prim.interior:
             inner = prim.faces.index(True)
             faces[inner ^ 1] = p  # the slab's inner face is the room's opposite face
     return faces

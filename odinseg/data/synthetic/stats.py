@@ -5,6 +5,10 @@ read back from disk as well as to freshly generated scenes.
 - ``instance_views``: per object instance, the views showing at least ``min_pixels`` of it,
   and whether some view has the whole instance inside its frustum (all target points
   project into the image in front of the camera; occlusion is ignored);
+- ``visible_fractions``: per object instance and view, the share of its target points the
+  view sees (projected inside the image, not occluded: the exact definition is on the
+  function); ``never_half_visible`` in :func:`scene_statistics` is the fraction of instances
+  whose best view sees at most half of them;
 - ``segment_purity``: how often superpoints cross instance boundaries;
 - ``adjacent_same_class_pairs``: same-class instances whose surfaces come within ``gap``;
 - ``class_guessing_accuracy``: leave-one-scene-out k-NN class guessing from colour features
@@ -59,6 +63,53 @@ def instance_views(scene, min_pixels: int = 20) -> dict[int, dict]:
     return out
 
 
+def visible_fractions(scene, *, depth_tolerance: tuple[float, float] = (0.05, 0.02)
+                      ) -> dict[int, np.ndarray]:
+    """Per object instance: the visible fraction in every view [V] (float64).
+
+    A target point p of instance i is visible in view v when, with the scene's intrinsics
+    and (written) camera-to-world pose, it lies in front of the camera (z > 0), its
+    projection falls on a pixel of the image (the pixel whose centre is nearest; pixel
+    centres at integer coordinates), that pixel's instance label is i, and the pixel's depth
+    reading d agrees with p's depth z: |d - z| <= a + b z with (a, b) = ``depth_tolerance``
+    (5 cm + 2 %: the sensor's noise and a surface's pixel footprint). A pixel without a
+    depth reading (d = 0) passes on its label alone. The visible fraction is the visible
+    points' share of the instance's target points; the labels exclude other objects in
+    front, the depth test the instance's own far side (a face behind its front face shows
+    the front face's label).
+    """
+    points = _np(scene.points).astype(np.float64)
+    instance = _np(scene.instance_points)
+    labels = _np(scene.instance)
+    depth = _np(scene.depth).astype(np.float64)
+    K = _np(scene.intrinsics).astype(np.float64)
+    poses = _np(scene.cam_to_world).astype(np.float64)
+    ids = object_instances(scene)
+    keep = np.isin(instance, ids)
+    xyz, owner = points[keep], instance[keep]
+    totals = np.bincount(owner, minlength=int(instance.max()) + 1).astype(np.float64)
+    height, width = labels.shape[1:]
+    fractions = np.zeros((len(ids), labels.shape[0]))
+    for v in range(labels.shape[0]):
+        R, t = poses[v, :3, :3], poses[v, :3, 3]
+        cam = np.einsum("ni,ij->nj", xyz - t, R)  # world -> camera (einsum: no BLAS rounding)
+        z = cam[:, 2]
+        front = z > 1e-6
+        zf = np.where(front, z, 1.0)
+        u = K[v, 0, 0] * cam[:, 0] / zf + K[v, 0, 1] * cam[:, 1] / zf + K[v, 0, 2]
+        w = K[v, 1, 1] * cam[:, 1] / zf + K[v, 1, 2]
+        col, row = np.floor(u + 0.5), np.floor(w + 0.5)
+        inside = front & (col >= 0) & (col < width) & (row >= 0) & (row < height)
+        index = np.flatnonzero(inside)
+        r, c = row[index].astype(np.int64), col[index].astype(np.int64)
+        reading = depth[v, r, c]
+        ok = (labels[v, r, c] == owner[index]) & (
+            (reading <= 0) | (np.abs(reading - z[index]) <= depth_tolerance[0] + depth_tolerance[1] * z[index]))
+        seen = np.bincount(owner[index[ok]], minlength=totals.shape[0])
+        fractions[:, v] = seen[ids] / np.maximum(totals[ids], 1.0)
+    return {inst: fractions[k] for k, inst in enumerate(ids)}
+
+
 def segment_purity(segments: np.ndarray, instance: np.ndarray) -> dict[str, float]:
     """Superpoints crossing instances: ``crossing_segments`` (fraction of segments holding
     points of two or more instances, void counting as one), ``crossing_points`` (fraction of
@@ -99,6 +150,7 @@ def scene_statistics(scene, raw_segments: np.ndarray | None = None, min_pixels: 
     """Calibration numbers of one scene (see the module docstring)."""
     views = instance_views(scene, min_pixels)
     counts = [v["views"] for v in views.values()]
+    best = np.array([f.max() if f.size else 0.0 for f in visible_fractions(scene).values()])
     depth = _np(scene.depth)
     stats = {
         "scene_id": scene.scene_id,
@@ -107,7 +159,10 @@ def scene_statistics(scene, raw_segments: np.ndarray | None = None, min_pixels: 
         "num_object_instances": len(views),
         "never_fully_in_frame": float(np.mean([not v["fully_inside"] for v in views.values()]))
         if views else 0.0,
+        "never_half_visible": float(np.mean(best <= 0.5)) if best.size else 0.0,
+        "median_best_visible_fraction": float(np.median(best)) if best.size else 0.0,
         "median_views_per_instance": float(np.median(counts)) if counts else 0.0,
+        "mean_views_per_instance": float(np.mean(counts)) if counts else 0.0,
         "instances_in_5_views": float(np.mean([c >= 5 for c in counts])) if counts else 0.0,
         "adjacent_same_class_pairs": adjacent_same_class_pairs(scene),
         "valid_depth": float((depth > 0).mean()),
