@@ -50,6 +50,15 @@ the evaluation's wall time for ``full_views_<V>`` rows; ``views`` the test views
 ``<json stem>_meta.json``: command, settings, data seeds, hardware and load. The JSON is
 rewritten after every finished run with every row evaluated so far; ``--collect`` rewrites
 it from the run folders without running anything (e.g. while a grid runs elsewhere).
+Paired effects (docs/ablations.md#design): every evaluated row also keeps its per-scene
+counts (``scenes_<row>.npz`` in the run folder), and ``<json stem>_paired.json`` holds the
+effect of ``full`` minus each other row (the claim first: ``full - none``) over the seeds both
+arms finished, with its paired hierarchical-bootstrap interval (seeds, then scenes within
+seeds, pooled scores recomputed per draw; ``--resamples``) and the minimum detectable effect
+(2.80 x its bootstrap SE); ``full`` and ``none`` train ``--claim-seeds`` (default 0-4), the
+others ``--seeds``; ``--pretrain-per-seed`` gives each seed its own 2D pre-training (else the
+shared one is listed under ``limits``). ``--synth family=apartment --frames 120`` runs the
+grid on the apartment family (docs/synthetic.md#scene-families).
 ``--report`` draws ``docs/ablations.png`` (means over seeds with 95% percentile-bootstrap
 intervals) and rewrites the table of docs/ablations.md between the ``ablations-table`` markers.
 """
@@ -208,6 +217,9 @@ def ensure_dataset(folder: Path, scenes: int, seed: int, config, workers: int) -
     marker = folder / "ablation_data.json"
     settings = {"scenes": scenes, "seed": seed, "config": dataclasses.asdict(config)}
     settings = json.loads(json.dumps(settings))  # tuples as lists, as they read back
+    if config.family == "room" and config.fov is None:  # as markers written before the families
+        for key in ("family", "fov", "apartment"):
+            settings["config"].pop(key, None)
     if marker.is_file():
         if json.loads(marker.read_text()) == settings:
             return folder
@@ -258,10 +270,43 @@ def _finite(value: float) -> float | None:
     return float(value) if value is not None and math.isfinite(value) else None
 
 
+def save_scene_statistics(path: Path, per_scene: dict) -> None:
+    """{scene: (SceneStatistics, confusion)} -> one .npz of plain arrays (no pickle)."""
+    arrays = {}
+    for scene_id, (stats, confusion) in per_scene.items():
+        for name, value in dataclasses.asdict(stats).items():
+            arrays[f"{scene_id}/{name}"] = np.asarray(value)
+        arrays[f"{scene_id}/confusion"] = np.asarray(confusion)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+
+
+def load_scene_statistics(path: Path, benchmark=None):
+    """The PooledScores of a run's saved per-scene statistics."""
+    from odinseg.evaluation.bootstrap import PooledScores
+    from odinseg.evaluation.instance import SceneStatistics
+
+    pooled = PooledScores(benchmark)
+    with np.load(path, allow_pickle=False) as data:
+        scenes = sorted({key.split("/")[0] for key in data.files})
+        for scene_id in scenes:
+            fields = {f.name: data[f"{scene_id}/{f.name}"] for f in dataclasses.fields(SceneStatistics)}
+            pooled.add(scene_id, SceneStatistics(**fields), data[f"{scene_id}/confusion"])
+    return pooled
+
+
+def scenes_path(run_dir: Path, name: str) -> Path:
+    """Where a row's per-scene statistics live (the paired comparison reads them)."""
+    return Path(run_dir) / f"scenes_{name}.npz"
+
+
 def evaluate_checkpoint(checkpoint: Path, run_config: Path, test_folders: list[Path],
-                        views: int | None, device: str = "cpu") -> dict[str, float | None]:
+                        views: int | None, device: str = "cpu", save: Path | None = None
+                        ) -> dict[str, float | None]:
     """ScanNet instance AP / AP50 / AP25 and semantic mIoU of a checkpoint on the test scenes,
-    with ``views`` evenly spaced views per scene (None: every frame)."""
+    with ``views`` evenly spaced views per scene (None: every frame); ``save``: an .npz for
+    the per-scene statistics (:func:`save_scene_statistics`)."""
     import torch
 
     from odinseg.inference.api import build_model
@@ -274,7 +319,10 @@ def evaluate_checkpoint(checkpoint: Path, run_config: Path, test_folders: list[P
                           "cpu" if device == "auto" else device)
     model, classes, _ = build_model(checkpoint)
     model.to(target)
-    result = validate(model, [Path(f) for f in test_folders], classes, config, target)
+    per_scene: dict = {}
+    result = validate(model, [Path(f) for f in test_folders], classes, config, target, per_scene=per_scene)
+    if save is not None:
+        save_scene_statistics(Path(save), per_scene)
     return {metric: _finite(result[f"val/{metric}"]) for metric in METRICS}
 
 
@@ -336,9 +384,10 @@ def run_job(job: Job) -> list[dict]:
         if done.get("test_key") == job.test_key and done.get("steps") == steps else {}
     rows = []
     for name, views in wanted:
-        if name not in by_name:
+        if name not in by_name or not scenes_path(run_dir, name).is_file():
             started = time.perf_counter()
-            scores = evaluate_checkpoint(checkpoint, run_dir / "config.yaml", job.test_folders, views, device)
+            scores = evaluate_checkpoint(checkpoint, run_dir / "config.yaml", job.test_folders, views, device,
+                                         save=scenes_path(run_dir, name))
             wall = train_wall if name == job.variant else time.perf_counter() - started
             by_name[name] = {"variant": name, "seed": job.seed, "steps": steps, **scores,
                              "wall_s": wall, "views": views}
@@ -372,32 +421,64 @@ def needs_pretraining(args: argparse.Namespace) -> bool:
     return not args.pretrained_2d and any(variant(name).init == "2d" for name in args.variants)
 
 
-def pretrain_job(args: argparse.Namespace, train_data: Path) -> Job:
+def pretrain_seed(args: argparse.Namespace, seed: int) -> int:
+    """The seed of the 2D pre-training run a variant of ``seed`` starts from: its own with
+    --pretrain-per-seed, else the one shared run (seed 0; a limit the outputs name)."""
+    return int(seed) if getattr(args, "pretrain_per_seed", False) else 0
+
+
+def pretrain_job(args: argparse.Namespace, train_data: Path, seed: int = 0) -> Job:
     """The 2D pre-training run: the shared recipe on 2D batches of the training scenes' frames
-    (standing in for the paper's COCO-trained Mask2Former), ``--pretrain-2d-steps`` steps, seed 0."""
-    overrides = run_overrides(PRETRAIN_2D, args.set, 0, args.pretrain_2d_steps, args.device)
-    return Job(variant=PRETRAIN_2D, seed=0, base_config=str(Path(args.config).resolve()), overrides=overrides,
-               run_dir=str(Path(args.out) / "runs" / PRETRAIN_2D / "seed_0"), train_data=str(train_data),
+    (standing in for the paper's COCO-trained Mask2Former), ``--pretrain-2d-steps`` steps."""
+    seed = pretrain_seed(args, seed)
+    overrides = run_overrides(PRETRAIN_2D, args.set, seed, args.pretrain_2d_steps, args.device)
+    return Job(variant=PRETRAIN_2D, seed=seed, base_config=str(Path(args.config).resolve()), overrides=overrides,
+               run_dir=str(Path(args.out) / "runs" / PRETRAIN_2D / f"seed_{seed}"), train_data=str(train_data),
                test_folders=[], test_key={}, steps=args.pretrain_2d_steps,
                threads=1 if args.parallel > 1 else args.threads, evaluate=False)
 
 
-def pretrained_2d_path(args: argparse.Namespace, train_data: Path) -> str:
-    """The checkpoint the "2d" variants start from: --pretrained-2d, or the grid's own run's final one."""
+def pretrained_2d_path(args: argparse.Namespace, train_data: Path, seed: int = 0) -> str:
+    """The checkpoint the "2d" variants of ``seed`` start from: --pretrained-2d, or the final
+    one of the grid's own run (:func:`pretrain_seed`)."""
     if args.pretrained_2d:
         return str(Path(args.pretrained_2d).resolve())
-    job = pretrain_job(args, train_data)
+    job = pretrain_job(args, train_data, seed)
     return str((Path(job.run_dir) / "checkpoints" / f"step_{job.steps}").resolve())
+
+
+CLAIM_VARIANTS = ("full", "none")  # the arms of the paper's central claim
+
+
+def seeds_of(args: argparse.Namespace, name: str) -> list[int]:
+    """Training seeds of a variant: --claim-seeds for full and none, else --seeds."""
+    claim = getattr(args, "claim_seeds", None)
+    return list(claim) if name in CLAIM_VARIANTS and claim else list(args.seeds)
+
+
+def all_seeds(args: argparse.Namespace) -> list[int]:
+    return sorted({s for name in args.variants for s in seeds_of(args, name)})
+
+
+def pretrain_jobs(args: argparse.Namespace, train_data: Path) -> list[Job]:
+    """The 2D pre-training runs the grid needs (one, or one per seed)."""
+    if not needs_pretraining(args):
+        return []
+    seeds = sorted({pretrain_seed(args, s) for name in args.variants if variant(name).init == "2d"
+                    for s in seeds_of(args, name)})
+    return [pretrain_job(args, train_data, s) for s in seeds]
 
 
 def build_jobs(args: argparse.Namespace, train_data: Path, test_folders: list[Path], test_key: dict) -> list[Job]:
     """Every variant x seed of the grid, seed-major (a partial grid holds whole seeds)."""
     from odinseg.train.experiment import load_experiment
 
-    pretrained = pretrained_2d_path(args, train_data)
     jobs = []
-    for seed in args.seeds:
+    for seed in all_seeds(args):
+        pretrained = pretrained_2d_path(args, train_data, seed)
         for name in args.variants:
+            if seed not in seeds_of(args, name):
+                continue
             overrides = run_overrides(name, args.set, seed, args.steps, args.device, pretrained)
             steps = load_experiment(args.config, overrides).train.max_steps
             jobs.append(Job(variant=name, seed=seed, base_config=str(Path(args.config).resolve()),
@@ -465,8 +546,11 @@ def run_grid(args: argparse.Namespace) -> list[dict]:
             "shared_overrides": list(args.set), "variants": {n: list(variant(n).overrides) for n in args.variants},
             "pretrained_2d": {"checkpoint": pretrained_2d_path(args, train_data),
                               "made_by": "--pretrained-2d (given)" if args.pretrained_2d else
-                              f"this grid: {args.pretrain_2d_steps} steps, overrides {list(PRETRAIN_2D_OVERRIDES)}"},
-            "seeds": list(args.seeds), "train_data": {"seed": train_seed, "folder": str(train_data)},
+                              f"this grid: {args.pretrain_2d_steps} steps, overrides {list(PRETRAIN_2D_OVERRIDES)}",
+                              "per_seed": bool(getattr(args, "pretrain_per_seed", False)) and not args.pretrained_2d},
+            "limits": grid_limits(args),
+            "seeds": list(args.seeds), "claim_seeds": list(getattr(args, "claim_seeds", None) or args.seeds),
+            "train_data": {"seed": train_seed, "folder": str(train_data)},
             "test_data": {**test_key, "note": "unseen: generated from a seed no training set uses"},
             "parallel": args.parallel, "hardware": hardware(), "load_start": _load()}
     jobs = build_jobs(args, train_data, test_folders, test_key)
@@ -475,7 +559,9 @@ def run_grid(args: argparse.Namespace) -> list[dict]:
         if previous.is_file():
             meta = {**json.loads(previous.read_text()), "collected": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
                     "collect_command": meta["command"], "variants": meta["variants"], "seeds": meta["seeds"]}
-        return write_results(args, jobs, meta)
+        rows = write_results(args, jobs, meta)
+        write_paired(args, jobs, meta)
+        return rows
     failures = []
 
     def finished(job: Job, rows: list[dict]) -> None:
@@ -483,9 +569,10 @@ def run_grid(args: argparse.Namespace) -> list[dict]:
               + "; ".join(f"{r['variant']} mAP {r['mAP']} mIoU {r['mIoU']}" for r in rows), flush=True)
         write_results(args, jobs, meta)
 
-    pretrain = [pretrain_job(args, train_data)] if needs_pretraining(args) else []
-    # the "2d" variants wait for the pre-training run; the others fill the second process meanwhile
+    pretrain = pretrain_jobs(args, train_data)
+    # the "2d" variants wait for the pre-training runs; the others fill the second process meanwhile
     waiting = [job for job in jobs if pretrain and variant(job.variant).init == "2d"]
+    pending_pretrain = len(pretrain)
     ready = [*pretrain, *(job for job in jobs if job not in waiting)]
     if args.parallel == 1:
         for job in [*ready, *waiting]:
@@ -512,11 +599,15 @@ def run_grid(args: argparse.Namespace) -> list[dict]:
                     if job.evaluate:
                         finished(job, rows)
                     else:
-                        futures.update({pool.submit(run_job, item): item for item in waiting})
-                        waiting = []
+                        pending_pretrain -= 1
+                        if pending_pretrain == 0:
+                            futures.update({pool.submit(run_job, item): item for item in waiting})
+                            waiting = []
     if failures:
         raise RuntimeError("runs failed: " + " | ".join(failures))
-    return write_results(args, jobs, meta)
+    rows = write_results(args, jobs, meta)
+    write_paired(args, jobs, meta)
+    return rows
 
 
 def rows_on_disk(job: Job) -> list[dict]:
@@ -542,6 +633,93 @@ def write_results(args: argparse.Namespace, jobs: list[Job], meta: dict) -> list
     _write_json(meta_path(path), {**meta, "load_end": _load(), "rows": len(rows),
                                   "finished": time.strftime("%Y-%m-%d %H:%M:%S %Z")})
     return rows
+
+
+def grid_limits(args: argparse.Namespace) -> list[str]:
+    """What the design does not control, stated in the outputs."""
+    limits = []
+    if args.pretrained_2d:
+        limits.append("every 2D-pretrained variant and seed starts from one given checkpoint (--pretrained-2d)")
+    elif not getattr(args, "pretrain_per_seed", False) and needs_pretraining(args):
+        limits.append("one shared 2D pre-training run (seed 0) feeds every seed of the 2D-pretrained variants "
+                      "(--pretrain-per-seed gives each seed its own); backbone_only and scratch lack its "
+                      f"{args.pretrain_2d_steps} extra 2D steps")
+    if args.test_scenes < 8:
+        limits.append(f"only {args.test_scenes} test scenes")
+    return limits
+
+
+def paired_path(json_path: Path) -> Path:
+    return Path(json_path).with_name(Path(json_path).stem + "_paired.json")
+
+
+def paired_effects(jobs: list[Job], pairs: list[tuple[str, str]], *, resamples: int = 2000,
+                   level: float = 0.95) -> list[dict]:
+    """Paired hierarchical bootstrap (odinseg.evaluation.bootstrap.paired_bootstrap) of each
+    pair (a, b) over the seeds both arms finished and the test scenes, from the runs' saved
+    per-scene statistics; rows ``{"a", "b", "seeds", "scenes", "metrics": {m: {...}}}``."""
+    from odinseg.evaluation.bootstrap import paired_bootstrap
+
+    pooled = {}
+    for job in jobs:
+        if not job.evaluate:
+            continue
+        names = [job.variant] + [views_name(v) for v in job.views]
+        for name in names:
+            path = scenes_path(Path(job.run_dir), name)
+            if path.is_file() and any(r["variant"] == name for r in rows_on_disk(job)):
+                pooled[(name, job.seed)] = load_scene_statistics(path)
+    out = []
+    for a, b in pairs:
+        seeds = sorted(s for (n, s) in pooled if n == a and (b, s) in pooled)
+        if not seeds:
+            continue
+        scenes = sorted(set.intersection(*(set(pooled[(n, s)].scene_ids) for s in seeds for n in (a, b))))
+        if not scenes:
+            continue
+        result = paired_bootstrap(lambda arm, seed, sample: pooled[(arm, seed)].score(sample), (a, b), seeds,
+                                  scenes, resamples=resamples, level=level)
+        out.append({"a": a, "b": b, "seeds": seeds, "scenes": scenes, "resamples": resamples, "level": level,
+                    "metrics": result})
+    return out
+
+
+def default_pairs(args: argparse.Namespace) -> list[tuple[str, str]]:
+    """full minus every other variant (the claim first: full - none), and full minus fewer test views."""
+    others = [n for n in ("none", *args.variants) if n != "full" and n in args.variants]
+    pairs = [("full", n) for n in dict.fromkeys(others)]
+    return pairs + [("full", views_name(v)) for v in args.views] if "full" in args.variants else pairs
+
+
+def paired_table(effects: list[dict]) -> str:
+    lines = ["| a - b | seeds | scenes | metric | effect x100 [95% CI] | MDE x100 | seeds a > b |",
+             "|---|---|---|---|---|---|---|"]
+    for item in effects:
+        for metric in METRICS:
+            m = item["metrics"].get(metric)
+            if m is None or not math.isfinite(m["effect"]):
+                continue
+            lines.append(f"| {item['a']} - {item['b']} | {len(item['seeds'])} | {len(item['scenes'])} | {metric} | "
+                         f"{100 * m['effect']:+.2f} [{100 * m['low']:+.2f}, {100 * m['high']:+.2f}] | "
+                         f"{100 * m['mde']:.2f} | {m['wins']}/{len(item['seeds'])} |")
+    return "\n".join(lines)
+
+
+def write_paired(args: argparse.Namespace, jobs: list[Job], meta: dict) -> list[dict]:
+    """``<json stem>_paired.json``: the paired effects with intervals and MDE; printed."""
+    effects = paired_effects(jobs, default_pairs(args), resamples=getattr(args, "resamples", 2000))
+    method = ("paired hierarchical bootstrap: each draw resamples the training seeds with replacement, "
+              "then the test scenes with replacement within each drawn seed (the same scenes for both arms), "
+              "recomputes each arm's pooled ScanNet scores on its draw and averages the per-seed differences; "
+              "interval: percentiles of the draws; MDE: 2.80 x the bootstrap SE of the difference "
+              "(two-sided alpha 0.05, power 0.8, normal approximation)")
+    _write_json(paired_path(Path(args.json)), {"method": method, "label": args.label, "limits": meta.get("limits", []),
+                                               "effects": effects})
+    if effects:
+        print(paired_table(effects), flush=True)
+    for limit in meta.get("limits", []):
+        print(f"limit: {limit}", flush=True)
+    return effects
 
 
 def meta_path(json_path: Path) -> Path:
@@ -673,7 +851,15 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=str(DEFAULT_CONFIG), help="base training config (default %(default)s)")
     p.add_argument("--out", default="runs/ablations", help="runs and data folder (default %(default)s)")
     p.add_argument("--variants", nargs="+", default=list(VARIANT_NAMES), choices=VARIANT_NAMES)
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="training seeds (default 0 1 2)")
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2],
+                   help="training seeds of the variants other than full and none (default 0 1 2)")
+    p.add_argument("--claim-seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4],
+                   help="training seeds of full and none, the arms of the claim (default 0 1 2 3 4)")
+    p.add_argument("--pretrain-per-seed", action="store_true",
+                   help="each seed's 2D-pretrained variants start from their own 2D pre-training run "
+                        "(default: one shared run, seed 0, named as a limit in the outputs)")
+    p.add_argument("--resamples", type=int, default=2000,
+                   help="draws of the paired hierarchical bootstrap (default 2000)")
     p.add_argument("--steps", type=int, default=None, help="training steps per run (default: the config's)")
     p.add_argument("--set", nargs="*", default=[], metavar="key=value",
                    help="config overrides shared by every variant (e.g. data.batch_size=1)")

@@ -52,11 +52,13 @@ def _class_means(per_class: dict[str, dict[str, float]], names: Sequence[str], k
 def validate(model: torch.nn.Module, folders: list[Path], classes: ClassList, config,
              device: torch.device, autocast: Callable[[], Any] = nullcontext,
              context: DistributedContext | None = None, *, class_names: Sequence[str] | None = None,
-             holdout: Sequence[str] = ()) -> dict[str, float]:
+             holdout: Sequence[str] = (), per_scene: dict | None = None) -> dict[str, float]:
     """3D instance AP and semantic mIoU on validation scenes (no augmentation; every mesh
     vertex, or with ``data.val_target_radius`` those the views see). ``config``: the run's
     ExperimentConfig; ``class_names``: the prompt of an open-vocabulary model (None: a closed
-    head predicting ``classes``)."""
+    head predicting ``classes``); ``per_scene``: a dict filled with {scene_id: (instance
+    SceneStatistics, [C, C+1] semantic confusion)} of this process's scenes, so that any
+    resample of scenes can be rescored (odinseg.evaluation.bootstrap.PooledScores)."""
     from odinseg.data.scannet import read_scannet_scene
     from odinseg.evaluation import InstanceEvaluator, SemanticEvaluator
     from odinseg.evaluation.benchmarks import benchmark_for_classes
@@ -101,6 +103,10 @@ def validate(model: torch.nn.Module, folders: list[Path], classes: ClassList, co
         instance_stats.append((scene.scene_id, stats))
         predicted = semantic_from_logits(class_logits, mask_logits)[point_to_token].cpu()
         semantic.add(scene.scene_id, semantic_gt, label_ids[predicted].numpy())
+        if per_scene is not None:
+            own = SemanticEvaluator(benchmark)
+            own.add(scene.scene_id, semantic_gt, label_ids[predicted].numpy())
+            per_scene[scene.scene_id] = (stats, own.confusion)
     model.train(was_training)
 
     parts = _gather((instance_stats, semantic.confusion), context)

@@ -24,7 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
     parser.add_argument("--scenes", type=int, default=1, metavar="N", help="number of scenes (default 1)")
     parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
-    parser.add_argument("--frames", type=int, default=60, metavar="F", help="views per scene (default 60)")
+    parser.add_argument("--frames", type=int, default=None, metavar="F",
+                        help="views per scene (default 60; apartments 120: their close sweep needs "
+                             "about twice the views for each object to be seen in several)")
     parser.add_argument("--frame-stride", type=int, default=1, metavar="S",
                         help="the path is walked in F*S steps and every S-th is written "
                              "(frame numbers 0, S, 2S, ...; default 1)")
@@ -95,7 +97,8 @@ def config_from_args(args: argparse.Namespace):
     layout = LayoutConfig(room_size=tuple(room_size or (3.0, 8.0)), min_objects=(objects or (8, 25))[0],
                           max_objects=(objects or (8, 25))[1], ceiling=args.ceiling, clutter=not args.no_clutter,
                           balance=args.balance)
-    config = SynthConfig(num_frames=args.frames, height=args.height, width=args.width,
+    frames = args.frames if args.frames is not None else (120 if family == "apartment" else 60)
+    config = SynthConfig(num_frames=frames, height=args.height, width=args.width,
                          frame_stride=args.frame_stride, point_spacing=args.spacing,
                          layout=layout, sensor=sensor, family=family, fov=getattr(args, "fov", None),
                          apartment=apartment)

@@ -151,6 +151,7 @@ def scene_statistics(scene, raw_segments: np.ndarray | None = None, min_pixels: 
     views = instance_views(scene, min_pixels)
     counts = [v["views"] for v in views.values()]
     best = np.array([f.max() if f.size else 0.0 for f in visible_fractions(scene).values()])
+    seen_3 = np.array(counts) >= 3
     depth = _np(scene.depth)
     stats = {
         "scene_id": scene.scene_id,
@@ -160,6 +161,8 @@ def scene_statistics(scene, raw_segments: np.ndarray | None = None, min_pixels: 
         "never_fully_in_frame": float(np.mean([not v["fully_inside"] for v in views.values()]))
         if views else 0.0,
         "never_half_visible": float(np.mean(best <= 0.5)) if best.size else 0.0,
+        # among the instances seen in >= 3 views: what cross-view fusion has to put together
+        "never_half_visible_seen_3": float(np.mean(best[seen_3] <= 0.5)) if seen_3.any() else 0.0,
         "median_best_visible_fraction": float(np.median(best)) if best.size else 0.0,
         "median_views_per_instance": float(np.median(counts)) if counts else 0.0,
         "mean_views_per_instance": float(np.mean(counts)) if counts else 0.0,
