@@ -112,3 +112,53 @@ def test_pooled_scores_equal_the_evaluator_on_the_same_scenes():
     assert got["mIoU"] == pytest.approx(semantic.result()["miou"], abs=1e-12)
     with pytest.raises(InputError, match="no statistics"):
         pooled.score(["nope"])
+
+
+def test_ablation_grid_pairs_runs_from_their_saved_scene_statistics(tmp_path):
+    """benchmarks/ablations.py: per-scene counts round-trip through the run folders' .npz and
+    the paired effect of full - none equals the mean over seeds of the pooled differences."""
+    import json
+
+    from _benchmark_scripts import load_benchmark
+
+    from odinseg.evaluation import SemanticEvaluator, scannet_benchmark
+    from odinseg.evaluation.instance import scene_statistics
+
+    ab = load_benchmark("ablations")
+    benchmark = scannet_benchmark()
+    rng = np.random.default_rng(7)
+    n = 2000
+    gt_inst = rng.integers(0, 5, (3, n))
+    labels = np.array([0, 3, 5, 7, 39])
+    jobs, direct = [], {}
+    for name, noise in (("full", 0.05), ("none", 0.3)):
+        for seed in (0, 1):
+            per_scene, pooled = {}, PooledScores(benchmark)
+            for k in range(3):
+                g = gt_inst[k]
+                gt = np.where(g > 0, labels[g] * 1000 + g, 0)
+                masks = np.stack([(g == i) ^ (rng.random(n) < noise) for i in range(1, 5)])
+                stats = scene_statistics(gt, masks, labels[1:], rng.random(4), benchmark, scene_id=f"s{k}")
+                sem = SemanticEvaluator(benchmark)
+                sem.add(f"s{k}", np.where(labels[g] > 0, labels[g], 1), np.where(rng.random(n) < 1 - noise,
+                                                                              np.where(labels[g] > 0, labels[g], 1), 4))
+                per_scene[f"s{k}"] = (stats, sem.confusion)
+                pooled.add(f"s{k}", stats, sem.confusion)
+            direct[(name, seed)] = pooled.score(["s0", "s1", "s2"])
+            run = tmp_path / name / f"seed_{seed}"
+            run.mkdir(parents=True)
+            ab.save_scene_statistics(ab.scenes_path(run, name), per_scene)
+            key = {"seed": 1}
+            (run / "eval.json").write_text(json.dumps({"test_key": key, "steps": 5, "rows": [
+                {"variant": name, "seed": seed, **direct[(name, seed)]}]}))
+            jobs.append(ab.Job(variant=name, seed=seed, base_config="", overrides=[], run_dir=str(run),
+                               train_data="", test_folders=[], test_key=key, steps=5))
+    loaded = ab.load_scene_statistics(ab.scenes_path(tmp_path / "full" / "seed_0", "full"))
+    assert loaded.score(["s0", "s1", "s2"]) == pytest.approx(direct[("full", 0)], nan_ok=True)
+    [effect] = ab.paired_effects(jobs, [("full", "none")], resamples=200)
+    assert effect["seeds"] == [0, 1] and effect["scenes"] == ["s0", "s1", "s2"]
+    for metric in ("mAP", "AP50", "mIoU"):
+        expected = np.mean([direct[("full", s)][metric] - direct[("none", s)][metric] for s in (0, 1)])
+        assert effect["metrics"][metric]["effect"] == pytest.approx(expected, abs=1e-12)
+        assert effect["metrics"][metric]["low"] <= effect["metrics"][metric]["high"]
+    assert "full - none" in ab.paired_table([effect])
