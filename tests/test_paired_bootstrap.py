@@ -10,8 +10,8 @@ import itertools
 import numpy as np
 import pytest
 
-from odinseg.evaluation.bootstrap import MDE_FACTOR, PooledScores, paired_bootstrap
 from odinseg.errors import InputError
+from odinseg.evaluation.bootstrap import MDE_FACTOR, PooledScores, paired_bootstrap
 
 
 def _ratio_score(table):

@@ -267,7 +267,7 @@ def generate_apartment(rng: np.random.Generator, layout_config: LayoutConfig | N
             add_wall(_wall_with_opening(1, (ya, ya + t), span, opening,
                                         door["height"] if door else lz, lz))
     rooms, group_offset = [], 0
-    for k, ((c, r), room_type) in enumerate(zip(cells, types)):
+    for (c, r), room_type in zip(cells, types):
         outer = tuple(w for w, edge in ((0, r == 0), (1, c == cols - 1), (2, r == rows - 1), (3, c == 0)) if edge)
         b = _furnish(rng, layout_config, config, room_type, np.array([widths[c], depths[r], lz]),
                      room_doors[(c, r)], outer)
