@@ -11,7 +11,7 @@ import torch
 from odinseg.errors import InputError
 from odinseg.geometry import choose_backend, knn
 
-FAST_BACKENDS = ["kdtree", "chunked"]
+FAST_BACKENDS = ["grid", "kdtree", "chunked"]
 
 
 def python_knn(query, reference, k, query_offsets=None, reference_offsets=None):
@@ -117,7 +117,7 @@ def test_ties_are_ordered_by_index():
 
 
 def test_auto_backend_and_errors():
-    assert choose_backend(torch.device("cpu")) == "kdtree"
+    assert choose_backend(torch.device("cpu")) == "grid"
     assert choose_backend(torch.device("cuda")) == "chunked"
     points = torch.rand(5, 3)
     bad = points.clone()

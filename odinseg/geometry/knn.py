@@ -13,8 +13,19 @@ rounded to the output dtype; it is ascending too, but two neighbours whose keys 
 ulp may share a returned distance while keeping their key order.
 
 Backends (chosen in ``choose_backend``, the one place that decides):
+- ``"grid"``: the default on CPU. A hashed block search (``_GridSearch``): the reference
+  points are sorted into cubic cells (a side picked from the cloud's density, one origin per
+  scene), a prefix-count table over the cell keys (dense, or binary search over the sorted
+  keys when the grid is too large for the table) gives the points of any run of cells along
+  z, and each query reads the (2R+1)^3 cells around its own (R = 1, then 2 for the rows that
+  R = 1 cannot prove). Its keys are the exact float64 keys, sorted with the candidate's row
+  as the tie-break; a row is accepted when its k-th key is below the distance from the
+  query to the outside of its block (rounding margin included), or when the block holds
+  its whole scene. Rows it cannot prove (isolated queries, very uneven density) go to the
+  ``"kdtree"`` path, so the result is exact for every input; only the speed depends on how
+  grid-like the cloud is (voxel centres: about 20-30 candidates a query).
 - ``"kdtree"``: scipy ``cKDTree`` per scene (built once per call), queried with parallel
-  workers; the default on CPU.
+  workers.
 - ``"chunked"``: squared distances by the matrix-product expansion (one ``addmm`` per block
   of Z-ordered, centred queries) + ``topk``, the blocks sized to a memory budget; the default
   on CUDA.
@@ -48,7 +59,7 @@ from odinseg.errors import InputError
 
 __all__ = ["knn", "knn_named", "knn_brute_force", "choose_backend", "fast_knn", "KNN_BACKENDS"]
 
-KNN_BACKENDS = ("auto", "kdtree", "chunked", "brute", "kdtree_fast")
+KNN_BACKENDS = ("auto", "grid", "kdtree", "chunked", "brute", "kdtree_fast")
 # Default size of one distance block of the chunked backend.
 DEFAULT_CHUNK_BYTES = {"cpu": 128 * 2**20, "cuda": 1024 * 2**20}
 # Queries per exactness pass: bounds the candidate temporaries to O(block * k).
@@ -94,7 +105,7 @@ def fast_knn(enabled: bool = True) -> Iterator[None]:
 
 
 def choose_backend(device: torch.device, backend: str = "auto") -> str:
-    """The backend that ``knn`` uses for tensors on ``device`` ("auto": kdtree on CPU,
+    """The backend that ``knn`` uses for tensors on ``device`` ("auto": grid on CPU,
     kdtree_fast on CPU inside ``fast_knn()``, chunked elsewhere)."""
     if backend not in KNN_BACKENDS:
         raise InputError(f"backend: expected one of {KNN_BACKENDS}, got {backend!r}")
@@ -102,7 +113,7 @@ def choose_backend(device: torch.device, backend: str = "auto") -> str:
         return backend
     if torch.device(device).type != "cpu":
         return "chunked"
-    return "kdtree" if _FAST.get() is None else "kdtree_fast"
+    return "grid" if _FAST.get() is None else "kdtree_fast"
 
 
 def _knn_kdtree_fast(query: torch.Tensor, reference: torch.Tensor, k: int,
@@ -494,11 +505,13 @@ def knn_named(
         if name == "kdtree_fast":
             return _knn_kdtree_fast(query, reference, k, q_offsets, r_offsets, dtype,
                                     _FAST.get() or _TreeCache())
+        if name == "grid" and device.type == "cpu":
+            return _knn_grid(query, reference, k, q_offsets, r_offsets, dtype)
         query_scene = _scene_of_rows(q_offsets)
         if name == "brute":
             return knn_brute_force(query, reference, k, query_scene,
                                    _scene_of_rows(r_offsets), dtype)
-        if name == "kdtree":
+        if name in ("kdtree", "grid"):  # grid off the CPU: the kdtree path
             searcher = _KDTreeSearcher(reference, r_offsets, workers=torch.get_num_threads())
         else:
             budget = chunk_bytes or DEFAULT_CHUNK_BYTES.get(device.type,
@@ -506,3 +519,27 @@ def knn_named(
             searcher = _ChunkedSearcher(reference, r_offsets, int(budget))
         request = _Request(query, reference, query_scene, r_offsets.diff(), k, dtype)
         return _exact_from_candidates(request, searcher)
+
+
+def _knn_grid(query: torch.Tensor, reference: torch.Tensor, k: int, q_offsets: torch.Tensor,
+              r_offsets: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """The "grid" backend (``knn_grid``): the hashed block search, then the kdtree path for
+    the queries it could not prove. CPU tensors; same result rule as every backend."""
+    import numpy as np
+
+    from odinseg.geometry.knn_grid import grid_knn
+
+    q = query.detach().to("cpu", torch.float64).numpy()
+    r = q if reference is query else reference.detach().to("cpu", torch.float64).numpy()
+    with np.errstate(over="ignore", invalid="ignore"):
+        keys, rows, left = grid_knn(q, r, k, q_offsets.tolist(), r_offsets.tolist())
+    distances = torch.from_numpy(np.sqrt(keys)).to(dtype)
+    indices = torch.from_numpy(rows)
+    if left.size:
+        sub = torch.from_numpy(left)
+        query_scene = _scene_of_rows(q_offsets)
+        searcher = _KDTreeSearcher(reference, r_offsets, workers=torch.get_num_threads())
+        request = _Request(query[sub], reference, query_scene[sub], r_offsets.diff(), k, dtype)
+        d, i = _exact_from_candidates(request, searcher)
+        distances[sub], indices[sub] = d, i
+    return distances, indices
