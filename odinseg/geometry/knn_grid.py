@@ -31,11 +31,11 @@ __all__ = ["grid_knn"]
 
 _EPS = float(np.finfo(np.float64).eps)
 _SLACK = 1e-12
-_PAD = 2  # cells of margin around the points (the largest R)
-RADII = (1, 2)
+_PAD = 4  # cells of margin around the points (the largest R)
+RADII = (1, 2, 4)
 # Widths (candidates per query) of the padded blocks; a query with more candidates than the
 # last is left to the caller.
-WIDTHS = (16, 24, 32, 48, 64, 96, 128)
+WIDTHS = (16, 24, 32, 48, 64, 96, 128, 256, 512, 1024)
 # Dense prefix table limit (cells); larger grids search the sorted keys instead.
 TABLE_CELLS = 1 << 24
 _CELLS_PER_BLOCK = 2048
@@ -62,6 +62,8 @@ def cell_size(reference: np.ndarray, scene: np.ndarray, low: np.ndarray, extent:
     largest scene extent ``extent``): the points-per-cell of a 32^3 and a 16^3 grid give the
     cloud's dimension d (2 for surfaces) and the side where a cell holds about
     ``_target_points_per_cell(k)`` points."""
+    step = max(1, reference.shape[0] // 65536)
+    reference, scene = reference[::step], scene[::step]
     n = reference.shape[0]
     side = 32
     coarse = extent / side * (1 + 1e-9)
@@ -69,27 +71,40 @@ def cell_size(reference: np.ndarray, scene: np.ndarray, low: np.ndarray, extent:
     fine = n / _occupied(cells, scene, side)
     half = n / _occupied(cells // 2, scene, side // 2)
     dim = float(np.clip(np.log2(max(half / fine, 1.0)), 1.0, 3.0))
+    fine *= step  # points per cell of the whole cloud
     return coarse * (_target_points_per_cell(k) / fine) ** (1.0 / dim), dim
 
 
 class _Grid:
-    def __init__(self, query, q_scene, reference, r_scene, low, h):
+    def __init__(self, query, q_scene, reference, r_scene, low, h, same):
+        """``same``: query is reference (one pass over the points)."""
         self.h = h
-        uq = (query - low[q_scene]) / h
-        ur = (reference - low[r_scene]) / h
-        cq = np.floor(uq)
-        cr = np.floor(ur)
-        hi = np.zeros(3)
-        if cq.size:
-            hi = np.maximum(hi, cq.max(0))
-        if cr.size:
-            hi = np.maximum(hi, cr.max(0))
-        self.dims = dims = hi.astype(np.int64) + 2 * _PAD + 2
-        self.num_scenes = int(max(q_scene.max(initial=0), r_scene.max(initial=0))) + 1
+        single = low.shape[0] == 1
+
+        def cells(points, scene):
+            u = []
+            for a in range(3):
+                shift = low[0, a] if single else low[scene, a]
+                u.append((points[:, a] - shift) / h)
+            return u
+
+        ur = cells(reference, r_scene)
+        uq = ur if same else cells(query, q_scene)
+        cr = [np.floor(x) for x in ur]
+        cq = cr if same else [np.floor(x) for x in uq]
+        hi = [max(cr[a].max(initial=0.0), cq[a].max(initial=0.0)) for a in range(3)]
+        self.dims = dims = np.array(hi, dtype=np.int64) + 2 * _PAD + 2
+        self.num_scenes = low.shape[0]
         self.total = self.num_scenes * int(dims[0]) * int(dims[1]) * int(dims[2])
-        self.frac = uq - cq  # [M,3] in [0, 1)
-        self.qkey = self.key(cq.astype(np.int64) + _PAD, q_scene)
-        rkey = self.key(cr.astype(np.int64) + _PAD, r_scene)
+        # distance (in cells) from each query to the nearest face of its cell
+        near = None
+        for a in range(3):
+            f = uq[a] - cq[a]
+            f = np.minimum(f, 1.0 - f)
+            near = f if near is None else np.minimum(near, f)
+        self.near = near
+        rkey = self.key(cr, r_scene)
+        self.qkey = rkey if same else self.key(cq, q_scene)
         n = reference.shape[0]
         if n < 2 or bool(np.all(rkey[1:] >= rkey[:-1])):
             self.perm = None
@@ -100,18 +115,15 @@ class _Grid:
             self.rkey = rkey[self.perm]
             sorted_ref = reference[self.perm]
         pad = np.full(max(WIDTHS) + 2, _FAR)
-        self.coords = [np.concatenate([np.ascontiguousarray(sorted_ref[:, a]), pad])
-                       for a in range(3)]
+        self.coords = [np.concatenate([sorted_ref[:, a], pad]) for a in range(3)]
         if self.perm is not None:
             self.perm_ext = np.concatenate([self.perm, n + np.arange(max(WIDTHS) + 2)])
-            self.ref_coords = [np.concatenate([np.ascontiguousarray(reference[:, a]), pad])
-                               for a in range(3)]
+            self.ref_coords = [np.concatenate([reference[:, a], pad]) for a in range(3)]
         self.num_ref = n
         change = np.flatnonzero(self.rkey[1:] != self.rkey[:-1]) + 1
         self.occupied = int(change.size + (n > 0))
-        if self.total + 1 <= max(TABLE_CELLS, 0) and self.total <= 64 * (n + query.shape[0]) \
-                + (1 << 16):
-            table = np.zeros(self.total + 1, dtype=np.int32 if n < 2**31 else np.int64)
+        if self.total + 1 <= TABLE_CELLS and self.total <= 64 * (n + query.shape[0]) + (1 << 16):
+            table = np.zeros(self.total + 1, dtype=np.int64)
             if n:
                 starts = np.concatenate([[0], change])
                 table[self.rkey[starts] + 1] = np.diff(np.append(starts, n))
@@ -120,38 +132,43 @@ class _Grid:
         else:
             self.table = None
 
-    def key(self, cells: np.ndarray, scene: np.ndarray) -> np.ndarray:
+    def key(self, cells: list[np.ndarray], scene: np.ndarray) -> np.ndarray:
+        """Linear key of float cell coordinates (per axis [n], without the pad)."""
         d = self.dims
-        return ((scene * d[0] + cells[:, 0]) * d[1] + cells[:, 1]) * d[2] + cells[:, 2]
+        key = cells[0].astype(np.int64)
+        key += _PAD
+        if self.num_scenes > 1:
+            key += scene * d[0]
+        key *= d[1]
+        key += cells[1].astype(np.int64)
+        key += _PAD
+        key *= d[2]
+        key += cells[2].astype(np.int64)
+        key += _PAD
+        return key
 
     def count_below(self, keys: np.ndarray) -> np.ndarray:
         """Number of references whose cell key is < each of ``keys`` (int64)."""
         if self.table is not None:
-            return self.table[keys].astype(np.int64)
+            return self.table[keys]
         return np.searchsorted(self.rkey, keys, side="left")
 
 
 def _positions(start: np.ndarray, count: np.ndarray, width: int, num_ref: int) -> np.ndarray:
-    """Concatenated runs [start, start + count) of each row ([c,J]) as [c,width] positions,
-    continued past the last run by sentinels num_ref, num_ref + 1, ..."""
-    cells, runs = start.shape
-    ends = np.cumsum(count, axis=1)  # [c,J] slot where run j ends
-    # Offset of run j: position = slot + offset; offsets never decrease along a row, so a
-    # running maximum of the offsets scattered at run starts gives every slot's offset.
-    after = np.empty_like(start)
-    after[:, :-1] = start[:, 1:]
-    after[:, -1] = num_ref
-    offset = after - ends  # [c,J] offset of the slots after run j
-    grid = np.full((cells, width + 1), np.iinfo(np.int64).min, dtype=np.int64)
-    grid[:, 0] = start[:, 0]
-    row = np.arange(cells)
-    for j in range(runs):
-        at = np.minimum(ends[:, j], width)
-        np.maximum(grid[row, at], offset[:, j], out=offset[:, j])
-        grid[row, at] = offset[:, j]
-    pos = np.maximum.accumulate(grid[:, :width], axis=1)
-    pos += np.arange(width)
-    return pos
+    """Concatenated runs [start, start + count) of each row ([c,J]) as [c,width] positions
+    (ascending), padded with the sentinel row num_ref."""
+    cells = start.shape[0]
+    flat_count = count.ravel()
+    size = int(flat_count.sum())
+    total = count.sum(axis=1)
+    before = np.cumsum(flat_count) - flat_count  # [c*J] first flat slot of each run
+    flat = np.repeat(start.ravel() - before, flat_count)
+    flat += np.arange(size)
+    dest = np.repeat(np.arange(cells) * width - (np.cumsum(total) - total), total)
+    dest += np.arange(size)
+    pos = np.full(cells * width, num_ref, dtype=np.int64)
+    pos[dest] = flat
+    return pos.reshape(cells, width)
 
 
 def _search_block(g: _Grid, qx, qy, qz, cell_of, start, count, width, k, bound_sq,
@@ -225,8 +242,7 @@ def _search(g: _Grid, query: np.ndarray, q_scene: np.ndarray, order: np.ndarray,
     start = g.count_below(low_key)
     count = g.count_below(low_key + span) - start
     total = count.sum(axis=1)  # [c]
-    frac = g.frac[order]
-    bound = np.minimum(frac + radius, (radius + 1) - frac).min(axis=1) * g.h
+    bound = (g.near[order] + radius) * g.h
     bound_sq = np.square(np.maximum(bound - margin, 0.0)) * (1 - _SLACK)
     whole = total[cell_of_query] >= scene_count[q_scene[order]]
     unproven = np.zeros(order.size, dtype=bool)
@@ -283,28 +299,50 @@ def grid_knn(query: np.ndarray, reference: np.ndarray, k: int, q_bounds: list[in
     h = max(h, extent * 2.0**-19)
     if num_scenes * (extent / h + 2 * _PAD + 3) ** 3 >= 2.0**60:
         return keys, rows, everything
-    g = _Grid(query, q_scene, reference, r_scene, low, h)
-    measured = num_ref / max(g.occupied, 1)
-    target = _target_points_per_cell(k)
-    if not 0.6 * target <= measured <= 1.6 * target:
-        g = _Grid(query, q_scene, reference, r_scene, low, h * (target / measured) ** (1 / dim))
+    same = query is reference
+    g = _Grid(query, q_scene, reference, r_scene, low, h, same)
     scene_count = np.diff(r_bounds)
-    # Rounding of (p - low) / h: a few ulps of the coordinates and of the cell coordinates.
-    margin = 16 * _EPS * (max(np.abs(query).max(initial=0.0), np.abs(reference).max(initial=0.0))
-                          + g.h * float(g.dims.max() + 1))
-    if query is reference and g.perm is None:
+    if same and g.perm is None:
         order = everything
-    elif query is reference:
+    elif same:
         order = g.perm
     else:
         order = np.argsort(g.qkey, kind="stable")
+
+    def margin_of(grid):
+        # Rounding of (p - low) / h: a few ulps of the coordinates and of the cell coordinates.
+        return 16 * _EPS * (max(np.abs(query).max(initial=0.0),
+                                np.abs(reference).max(initial=0.0))
+                            + grid.h * float(grid.dims.max() + 1))
+
+    # Tune the side on a sample of the queries: the 3x3x3 block proves a query when its k-th
+    # distance is below the distance to the block's outside (at least h), so h is set a
+    # little above the sample's 90th percentile of k-th distances.
+    sample = order[::max(1, order.size // 512)]
+    if order.size > 4096:
+        sample_keys = np.full((num_query, k), np.inf)
+        sample_rows = np.full((num_query, k), -1, dtype=np.int64)
+        rest = sample
+        for radius in RADII:
+            rest = _search(g, query, q_scene, rest, k, radius, scene_count, sample_keys,
+                           sample_rows, margin_of(g))
+        kth = sample_keys[sample, k - 1]
+        kth = np.sqrt(kth[(kth < 1e299) & (sample_rows[sample, k - 1] < num_ref)])
+        if kth.size >= 32:
+            tuned = 1.08 * float(np.quantile(kth, 0.9))
+            if tuned > 0 and not 0.8 < tuned / g.h < 1.03 \
+                    and num_scenes * (extent / tuned + 2 * _PAD + 3) ** 3 < 2.0**60:
+                g = _Grid(query, q_scene, reference, r_scene, low, tuned, same)
+                if not same:
+                    order = np.argsort(g.qkey, kind="stable")
+                elif g.perm is None:
+                    order = everything
+                else:
+                    order = g.perm
+    margin = margin_of(g)
     for radius in RADII:
         order = _search(g, query, q_scene, order, k, radius, scene_count, keys, rows, margin)
-    found = rows >= 0
-    rows[~found] = -1
-    keys[~found] = np.inf
-    # sentinel slots (past the last reference) are "none"
-    none = rows >= num_ref
+    none = rows >= num_ref  # sentinel slots (past the last reference): none
     rows[none] = -1
     keys[none] = np.inf
     return keys, rows, order
