@@ -100,7 +100,7 @@ def test_fast_knn_matches_exact_knn_without_ties():
 
 
 def test_fast_knn_choice_and_tree_reuse():
-    assert choose_backend(torch.device("cpu")) == "kdtree"
+    assert choose_backend(torch.device("cpu")) == "grid"
     gen = torch.Generator().manual_seed(3)
     reference = torch.rand(200, 3, generator=gen)
     query = torch.rand(40, 3, generator=gen)
@@ -114,8 +114,8 @@ def test_fast_knn_choice_and_tree_reuse():
         moved = knn(query, reference, 4)
         assert torch.equal(moved[1], knn(query, reference, 4, backend="kdtree")[1])
         with fast_knn(False):
-            assert choose_backend(torch.device("cpu")) == "kdtree"
-    assert choose_backend(torch.device("cpu")) == "kdtree"
+            assert choose_backend(torch.device("cpu")) == "grid"
+    assert choose_backend(torch.device("cpu")) == "grid"
 
 
 def test_row_image_convolutions_match_the_column_layout():
