@@ -35,9 +35,9 @@ _PAD = 4  # cells of margin around the points (the largest R)
 RADII = (1, 2, 4)
 # Widths (candidates per query) of the padded blocks; a query with more candidates than the
 # last is left to the caller.
-WIDTHS = (16, 24, 32, 48, 64, 96, 128, 256, 512, 1024)
+WIDTHS = (8, 16, 24, 32, 48, 64, 96, 128, 256, 512, 1024)
 # Dense prefix table limit (cells); larger grids search the sorted keys instead.
-TABLE_CELLS = 1 << 24
+TABLE_CELLS = 1 << 23
 _CELLS_PER_BLOCK = 2048
 # Sentinel coordinate: its squared distance to any finite query (|x| < 1e150) is ~1e300,
 # finite and above every real key.
@@ -47,7 +47,7 @@ _FAR = 1e150
 def _target_points_per_cell(k: int) -> float:
     """Mean references per occupied cell the cell side aims at (about 2.3 for k = 8: the
     3x3x3 block then proves nearly every query of a voxelised surface)."""
-    return 0.22 * k + 0.55
+    return 0.22 * max(k, 3) + 0.55
 
 
 def _occupied(cells: np.ndarray, scene: np.ndarray, side: int) -> int:
@@ -122,8 +122,8 @@ class _Grid:
         self.num_ref = n
         change = np.flatnonzero(self.rkey[1:] != self.rkey[:-1]) + 1
         self.occupied = int(change.size + (n > 0))
-        if self.total + 1 <= TABLE_CELLS and self.total <= 64 * (n + query.shape[0]) + (1 << 16):
-            table = np.zeros(self.total + 1, dtype=np.int64)
+        if self.total + 1 <= TABLE_CELLS and self.total <= 32 * (n + query.shape[0]) + (1 << 16):
+            table = np.zeros(self.total + 1, dtype=np.int32 if n < 2**31 else np.int64)
             if n:
                 starts = np.concatenate([[0], change])
                 table[self.rkey[starts] + 1] = np.diff(np.append(starts, n))
@@ -150,7 +150,7 @@ class _Grid:
     def count_below(self, keys: np.ndarray) -> np.ndarray:
         """Number of references whose cell key is < each of ``keys`` (int64)."""
         if self.table is not None:
-            return self.table[keys]
+            return self.table[keys].astype(np.int64)
         return np.searchsorted(self.rkey, keys, side="left")
 
 
@@ -330,7 +330,8 @@ def grid_knn(query: np.ndarray, reference: np.ndarray, k: int, q_bounds: list[in
         kth = np.sqrt(kth[(kth < 1e299) & (sample_rows[sample, k - 1] < num_ref)])
         if kth.size >= 32:
             tuned = 1.08 * float(np.quantile(kth, 0.9))
-            if tuned > 0 and not 0.8 < tuned / g.h < 1.03 \
+            # (small k: a side below the default buys nothing, blocks are at least 8 wide)
+            if tuned > 0 and (tuned > 1.03 * g.h or tuned < 0.8 * g.h and k >= 6) \
                     and num_scenes * (extent / tuned + 2 * _PAD + 3) ** 3 < 2.0**60:
                 g = _Grid(query, q_scene, reference, r_scene, low, tuned, same)
                 if not same:
