@@ -164,24 +164,43 @@ def load_scores(folder: Path):
     return scores
 
 
-def paired_bootstrap(arm, base, scenes: list[str], resamples: int, seed: int = 0) -> dict:
-    """Per score: arm, base, arm - base on all scenes, and 95% percentile intervals of the
-    difference over paired resamples of scenes."""
+def resamples_of(scenes: list[str], resamples: int, seed: int = 0) -> list[list[str]]:
+    """``resamples`` draws of len(scenes) scenes with replacement, shared by every arm (paired)."""
     rng = np.random.default_rng(seed)
-    full_arm, full_base = arm.headline(scenes), base.headline(scenes)
-    draws = []
-    for _ in range(resamples):
-        sample = [scenes[i] for i in rng.integers(0, len(scenes), len(scenes))]
-        a, b = arm.headline(sample), base.headline(sample)
-        draws.append({k: a[k] - b[k] for k in a})
+    return [[scenes[i] for i in rng.integers(0, len(scenes), len(scenes))] for _ in range(resamples)]
+
+
+def score_draws(scores, samples: list[list[str]], desc: str = "") -> list[dict[str, float]]:
+    """The headline scores of every resample (the 2D COCO evaluation is most of the time)."""
+    from tqdm import tqdm
+
+    return [scores.headline(sample) for sample in tqdm(samples, desc=desc, unit="resample", disable=not desc)]
+
+
+def _percentiles(values: list[float]) -> list[float]:
+    values = np.asarray(values, dtype=np.float64)
+    values = values[np.isfinite(values)]
+    return [float(x) for x in np.percentile(values, [2.5, 97.5])] if values.size else [math.nan, math.nan]
+
+
+def paired_difference(full_arm: dict, full_base: dict, draws_arm: list[dict], draws_base: list[dict]) -> dict:
+    """Per score: arm, base, arm - base on all scenes, and the 95% percentile interval of the
+    difference over the paired resamples."""
     result = {}
     for key in full_arm:
-        values = np.array([d[key] for d in draws], dtype=np.float64)
-        values = values[np.isfinite(values)]
-        low, high = np.percentile(values, [2.5, 97.5]) if values.size else (math.nan, math.nan)
+        diffs = [a[key] - b[key] for a, b in zip(draws_arm, draws_base)]
+        finite = np.asarray(diffs, dtype=np.float64)
+        finite = finite[np.isfinite(finite)]
         result[key] = {"arm": full_arm[key], "base": full_base[key], "difference": full_arm[key] - full_base[key],
-                       "interval_95": [float(low), float(high)], "spread_sd": float(values.std()) if values.size else None}
+                       "interval_95": _percentiles(diffs), "spread_sd": float(finite.std()) if finite.size else None}
     return result
+
+
+def paired_bootstrap(arm, base, scenes: list[str], resamples: int, seed: int = 0) -> dict:
+    """``paired_difference`` of two arms over ``resamples`` shared resamples of ``scenes``."""
+    samples = resamples_of(scenes, resamples, seed)
+    return paired_difference(arm.headline(scenes), base.headline(scenes), score_draws(arm, samples),
+                             score_draws(base, samples))
 
 
 def arm_curve(out: Path, arm: str) -> list[dict]:
@@ -198,8 +217,6 @@ def arm_curve(out: Path, arm: str) -> list[dict]:
 
 
 def report(args: argparse.Namespace) -> int:
-    from odinseg.evaluation.bootstrap import bootstrap_intervals
-
     arms = {arm: load_scores(args.out / arm / "heldout") for arm in args.arms
             if (args.out / arm / "heldout").is_dir()}
     if BASE not in arms:
@@ -211,19 +228,23 @@ def report(args: argparse.Namespace) -> int:
                                "command": " ".join(sys.argv[1:])}}
     lines = ["| arm | steps | " + " | ".join(SCORES) + " | AP50 - base [95%] | mIoU - base [95%] | 2D AP50 - base [95%] |",
              "|---|---|" + "---|" * (len(SCORES) + 3)]
-    for arm, scores in arms.items():
+    samples = resamples_of(scenes, args.resamples)
+    draws, headlines = {}, {}
+    for arm, scores in list(arms.items()):
         missing = sorted(set(scenes) - set(scores.instance_stats))
         if missing:
             print(f"{arm}: {len(missing)} held-out scenes not scored yet (e.g. {missing[0]}), skipped", file=sys.stderr)
+            del arms[arm]
             continue
-        headline = scores.headline(scenes)
-        intervals = bootstrap_intervals(scenes, scores.headline, resamples=args.resamples)
+        headlines[arm], draws[arm] = scores.headline(scenes), score_draws(scores, samples, desc=arm)
+    for arm in arms:
+        headline = headlines[arm]
         points = arm_curve(args.out, arm)
         entry = {"overrides": list(ARMS[arm][0]), "hypothesis": ARMS[arm][1], "scores": headline,
-                 "intervals_95": {k: list(v) for k, v in intervals.items()},
+                 "intervals_95": {k: _percentiles([d[k] for d in draws[arm]]) for k in headline},
                  "validation_curve": points}
         if arm != BASE:
-            entry["vs_base"] = paired_bootstrap(scores, arms[BASE], scenes, args.resamples)
+            entry["vs_base"] = paired_difference(headline, headlines[BASE], draws[arm], draws[BASE])
         results[arm] = entry
         steps = points[-1]["step"] if points else "?"
         diffs = []
@@ -307,7 +328,7 @@ def parser() -> argparse.ArgumentParser:
             s.add_argument("--frames-2d", type=int, default=6, help="of those, frames scored alone in 2D")
             s.add_argument("--short-edge", type=int, default=120, help="the model's view size (0: as stored)")
         if name == "report":
-            s.add_argument("--resamples", type=int, default=500)
+            s.add_argument("--resamples", type=int, default=200)
             s.add_argument("--json", type=Path, default=DEFAULT_JSON)
             s.add_argument("--figure", type=Path, default=DEFAULT_FIGURE)
     return p
