@@ -1,6 +1,6 @@
 """Checkpoint folders: resolve, read, build the model, write, export and convert.
 
-A checkpoint folder (DESIGN.md section 5) holds ``model.safetensors`` + ``config.yaml`` (the
+A checkpoint folder (docs/design.md#checkpoints) holds ``model.safetensors`` + ``config.yaml`` (the
 model's ODINConfig) + ``classes.json``, and optionally ``inference.yaml`` (Segmenter defaults
 that suit the model, read by ``odinseg.inference.load_model``). A preset name stands for a
 randomly initialised model of that preset.

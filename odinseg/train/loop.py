@@ -48,6 +48,9 @@ from odinseg.train.data import (
     class_list,
     coco_categories,
     collate,
+    repeat_factors,
+    repeated_scenes,
+    scene_classes,
     seen_classes,
 )
 from odinseg.train.distributed import (
@@ -59,6 +62,7 @@ from odinseg.train.distributed import (
     shutdown_distributed,
     wrap_model,
 )
+from odinseg.train.ema import WeightAverageHook
 from odinseg.train.experiment import ExperimentConfig, build_model_config, resolved
 from odinseg.train.hooks import (
     CheckpointHook,
@@ -73,7 +77,7 @@ from odinseg.train.validation import scene_frames_as_coco, validate, validate_2d
 log = logging.getLogger("odinseg.train")
 
 # Seed-stream tags (derive_seed's first key after the run seed).
-_STEP_RNG, _MODALITY_RNG, _SAMPLER_3D, _SAMPLER_2D, _WORKER_RNG = 11, 12, 13, 14, 15
+_STEP_RNG, _MODALITY_RNG, _SAMPLER_3D, _SAMPLER_2D, _WORKER_RNG, _REPEAT_RNG = 11, 12, 13, 14, 15, 16
 
 ModelBuilder = Callable[[ExperimentConfig, ClassList], tuple[torch.nn.Module, Any]]
 
@@ -415,6 +419,12 @@ class Trainer:
         self.run_dir, self.context, self.device, self.loop = run_dir, context, context.device, loop
         self.classes = class_list(config.data.classes)
         train_folders = list_scenes(config.data.root, config.data.train_split)
+        if config.data.repeat_threshold > 0:
+            factors = repeat_factors([scene_classes(f, self.classes, config.data.label_column)
+                                      for f in train_folders], config.data.repeat_threshold)
+            train_folders = repeated_scenes(train_folders, factors, derive_seed(loop.seed, _REPEAT_RNG))
+            log.info("repeat-factor sampling: %d training scenes as %d (largest factor %.2f)",
+                     len(factors), len(train_folders), float(factors.max()))
         self.val_folders = _validation_folders(config) if loop.validate else []
         existing = ckpt.latest_checkpoint(run_dir)
         if existing is not None and not resume:
@@ -490,7 +500,8 @@ class Trainer:
         checkpoint = self.resumed_from
         loaded = ckpt.load_checkpoint(checkpoint)
         ckpt.check_model_state(checkpoint, loaded.model_state, self.model)
-        self.model.load_state_dict(loaded.model_state)
+        # a run with a weight average saved the average as the model and its own weights apart
+        self.model.load_state_dict(loaded.tensors.get("train_model", loaded.model_state))
         try:
             load_optimizer_state(self.optimizer, loaded.tensors["optimizer"])
         except (ValueError, KeyError) as error:
@@ -572,8 +583,10 @@ class Trainer:
 
 
 def default_hooks(trainer: Trainer, *, show_progress: bool = True) -> list[HookBase]:
-    """The hooks of a run, in order: time budget, logging, checkpoints, validation."""
-    return [TimeBudgetHook(), LoggingHook(show_progress), CheckpointHook(), validation_hook(trainer)]
+    """The hooks of a run, in order: time budget, logging, the weight average (with
+    ``train.ema_decay``), checkpoints, validation."""
+    average = [WeightAverageHook(trainer.loop.ema_decay)] if trainer.loop.ema_decay > 0 else []
+    return [TimeBudgetHook(), LoggingHook(show_progress), *average, CheckpointHook(), validation_hook(trainer)]
 
 
 def validation_hook(trainer: Trainer) -> ValidationHook:
