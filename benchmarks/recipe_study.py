@@ -39,6 +39,7 @@ DEFAULT_CONFIG = ROOT / "configs" / "odin_tiny_synthetic_stage3.yaml"
 DEFAULT_JSON = ROOT / "benchmarks" / "results" / "recipe_study.json"
 DEFAULT_FIGURE = ROOT / "docs" / "recipe_study.png"
 BASE = "base"
+START = "start"  # the weights every arm continues, scored as they are (a reference, not an arm)
 # The pre-registered arms: name -> (overrides on the stage-3 config, hypothesis)
 ARMS: dict[str, tuple[tuple[str, ...], str]] = {
     BASE: ((), "the stage-3 recipe: lr 1e-4, 2 x 8 views at 120x160, one AdamW"),
@@ -97,6 +98,8 @@ def latest(run: Path) -> Path | None:
 
 
 def final_weights(out: Path, arm: str) -> Path | None:
+    if arm == START:
+        return convergence.DEFAULT_INIT
     return latest(out / ("restart_b" if arm == "restart" else arm))
 
 
@@ -240,13 +243,14 @@ def report(args: argparse.Namespace) -> int:
     for arm in arms:
         headline = headlines[arm]
         points = arm_curve(args.out, arm)
-        entry = {"overrides": list(ARMS[arm][0]), "hypothesis": ARMS[arm][1], "scores": headline,
+        overrides, hypothesis = ARMS.get(arm, ((), "the starting weights, not trained further"))
+        entry = {"overrides": list(overrides), "hypothesis": hypothesis, "scores": headline,
                  "intervals_95": {k: _percentiles([d[k] for d in draws[arm]]) for k in headline},
                  "validation_curve": points}
         if arm != BASE:
             entry["vs_base"] = paired_difference(headline, headlines[BASE], draws[arm], draws[BASE])
         results[arm] = entry
-        steps = points[-1]["step"] if points else "?"
+        steps = points[-1]["step"] if points else (0 if arm == START else "?")
         diffs = []
         for key in ("AP50", "mIoU", "2d_AP50"):
             if arm == BASE:
@@ -311,7 +315,8 @@ def parser() -> argparse.ArgumentParser:
     for name in ("train", "score", "report"):
         s = sub.add_parser(name)
         s.add_argument("--out", type=Path, required=True, help="folder of the arms' runs")
-        s.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS))
+        choices = list(ARMS) if name == "train" else [START, *ARMS]
+        s.add_argument("--arms", nargs="+", default=choices, choices=choices)
         if name == "train":
             s.add_argument("--data", type=Path, required=True, help="odinseg synth folder (train and val splits)")
             s.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
