@@ -314,28 +314,6 @@ def _catmull_rom_open(points: np.ndarray, samples_per_segment: int) -> np.ndarra
     return np.concatenate(out)
 
 
-def _push_out_room(xy: np.ndarray, obstacles: list[tuple], lo: np.ndarray, hi: np.ndarray,
-                   obstacle_margin: float, wall_margin: float) -> np.ndarray:
-    """Camera positions [N,2] moved out of obstacle footprints (grown by the margin) and
-    into the room rectangle [lo, hi] shrunk by the wall margin."""
-    xy = xy.copy()
-    for _ in range(3):
-        for cx, cy, hx, hy, yaw, _, _ in obstacles:
-            c, s = math.cos(yaw), math.sin(yaw)
-            d = xy - [cx, cy]
-            lx, ly = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
-            gx, gy = hx + obstacle_margin, hy + obstacle_margin
-            inside = (np.abs(lx) < gx) & (np.abs(ly) < gy)
-            if not inside.any():
-                continue
-            along_x = (gx - np.abs(lx)) < (gy - np.abs(ly))
-            lx = np.where(inside & along_x, np.sign(lx + 1e-12) * gx, lx)
-            ly = np.where(inside & ~along_x, np.sign(ly + 1e-12) * gy, ly)
-            xy[:, 0], xy[:, 1] = cx + c * lx - s * ly, cy + s * lx + c * ly
-        xy = np.clip(xy, lo + wall_margin, hi - wall_margin)
-    return xy
-
-
 def _room_of(box: tuple, rooms: list[dict]) -> int:
     for k, room in enumerate(rooms):
         x0, y0, x1, y1 = room["box"]
@@ -348,7 +326,7 @@ def sweep_trajectory(layout: Layout, num_poses: int, rng: np.random.Generator,
                      config: ApartmentConfig | None = None) -> np.ndarray:
     """``num_poses`` camera-to-world poses [N,4,4] walking the rooms in order through the
     doorways, close to every labelled object (see the module docstring)."""
-    from odinseg.data.synthetic.trajectory import _smooth_wave, look_at
+    from odinseg.data.synthetic.trajectory import _smooth_wave, look_at, push_out_of_boxes
 
     config = config or ApartmentConfig()
     rooms = layout.rooms or [{"box": (0.0, 0.0, float(layout.size[0]), float(layout.size[1]))}]
@@ -426,7 +404,7 @@ def sweep_trajectory(layout: Layout, num_poses: int, rng: np.random.Generator,
         x0, y0, x1, y1 = rooms[k]["box"]
         path = _catmull_rom_open(np.array(way), 24)
         aim = _catmull_rom_open(np.array(look), 24)
-        path[:, :2] = _push_out_room(path[:, :2], obstacles[k], np.array([x0, y0]), np.array([x1, y1]),
+        path[:, :2] = push_out_of_boxes(path[:, :2], obstacles[k], np.array([x0, y0]), np.array([x1, y1]),
                                      config.obstacle_margin, config.wall_margin)
         positions.append(path)
         aims.append(aim)

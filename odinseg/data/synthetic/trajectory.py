@@ -70,14 +70,22 @@ def _push_out(xy: np.ndarray, layout: Layout, config: TrajectoryConfig) -> np.nd
     inside the room's wall margin."""
     obstacles = [o.box for o in layout.objects
                  if o.label not in ("wall", "floor", "ceiling") and o.box[6] > 0.95]
+    return push_out_of_boxes(xy, obstacles, np.zeros(2), np.asarray(layout.size[:2], dtype=np.float64),
+                             config.obstacle_margin, config.wall_margin)
+
+
+def push_out_of_boxes(xy: np.ndarray, obstacles: list[tuple], lo: np.ndarray, hi: np.ndarray,
+                      obstacle_margin: float, wall_margin: float) -> np.ndarray:
+    """Camera positions xy [N,2] moved out of obstacle footprints (``(cx, cy, hx, hy, yaw, z0,
+    z1)`` boxes grown by ``obstacle_margin``, each point to its nearest side) and into the
+    rectangle [lo, hi] shrunk by ``wall_margin``; three passes -> [N,2]."""
     xy = xy.copy()
-    m = config.obstacle_margin
     for _ in range(3):
         for cx, cy, hx, hy, yaw, _, _ in obstacles:
             c, s = math.cos(yaw), math.sin(yaw)
             d = xy - [cx, cy]
             lx, ly = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
-            gx, gy = hx + m, hy + m
+            gx, gy = hx + obstacle_margin, hy + obstacle_margin
             inside = (np.abs(lx) < gx) & (np.abs(ly) < gy)
             if not inside.any():
                 continue
@@ -85,9 +93,8 @@ def _push_out(xy: np.ndarray, layout: Layout, config: TrajectoryConfig) -> np.nd
             lx = np.where(inside & along_x, np.sign(lx + 1e-12) * gx, lx)
             ly = np.where(inside & ~along_x, np.sign(ly + 1e-12) * gy, ly)
             xy[:, 0], xy[:, 1] = cx + c * lx - s * ly, cy + s * lx + c * ly
-        margin = config.wall_margin
-        xy[:, 0] = np.clip(xy[:, 0], margin, layout.size[0] - margin)
-        xy[:, 1] = np.clip(xy[:, 1], margin, layout.size[1] - margin)
+        xy[:, 0] = np.clip(xy[:, 0], lo[0] + wall_margin, hi[0] - wall_margin)
+        xy[:, 1] = np.clip(xy[:, 1], lo[1] + wall_margin, hi[1] - wall_margin)
     return xy
 
 
