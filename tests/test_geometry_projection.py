@@ -74,7 +74,8 @@ def test_stride_samples_top_left_pixel_of_each_cell(stride):
     full, _ = unproject(depth, k, pose)
     xyz, valid = unproject(depth, k, pose, stride=stride)
     assert xyz.shape[1:3] == (math.ceil(10 / stride), math.ceil(13 / stride))
-    torch.testing.assert_close(xyz, full[:, ::stride, ::stride], rtol=0, atol=0)
+    # the same pixels: float64 rounding of the batched product may differ with the batch shape
+    torch.testing.assert_close(xyz, full[:, ::stride, ::stride], rtol=0, atol=1e-12)
     assert valid.shape == xyz.shape[:3]
 
 

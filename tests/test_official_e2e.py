@@ -24,6 +24,9 @@ from tests.official_weights import official_state
 
 FIXTURES = Path(__file__).parent / "fixtures"
 TOL = 1e-4
+# an instance score averages sigmoids over its mask, so it carries the logits' error and the
+# pixels at the threshold: 1.06e-4 measured on a second x86_64 CPU (2D, a 0.11 score)
+SCORE_TOL = 2e-4
 pytestmark = pytest.mark.slow  # a ResNet-50 ODIN built, filled and run twice: ~30-40 s on 2 loaded cores
 
 
@@ -78,20 +81,29 @@ def ours_2d(official, converted):
         return converted[0](ImageBatch(rgb=tensors["2d.rgb"][None]))
 
 
-def canonical(classes: torch.Tensor, masks: torch.Tensor, scores: torch.Tensor) -> list[int]:
-    """An order of instances (classes [K], masks [K,N] bool, scores [K]) that near-equal scores
-    cannot permute: by class, then mask, then score (two instances that only this last key
-    separates have equal classes and masks, so swapping them changes no compared value)."""
-    rows = [(int(c), m.to(torch.uint8).numpy().tobytes(), float(s)) for c, m, s in zip(classes, masks, scores)]
-    return sorted(range(len(rows)), key=rows.__getitem__)
+def assert_same_instances(classes, masks, scores, reference_classes, reference_masks, reference_scores,
+                          ambiguous: torch.Tensor | None = None):
+    """The same instances in any order: ours (classes [K], masks [K,N] bool, scores [K]) and
+    the reference pair one to one (an optimal assignment, so near-equal scores cannot
+    mispair) such that each pair has the same class, scores within SCORE_TOL and equal masks
+    except at ``ambiguous [N]`` points (where a mask logit lies within TOL of 0, so the
+    threshold at 0 may fall either way on another CPU)."""
+    from scipy.optimize import linear_sum_assignment
+
+    assert len(classes) == len(reference_classes)
+    free = ambiguous if ambiguous is not None else torch.zeros(masks.shape[1], dtype=torch.bool)
+    differing = ((masks[:, None] != reference_masks[None]) & ~free).sum(-1).double()  # [K,K]
+    compatible = (classes[:, None] == reference_classes[None]) & \
+        ((scores[:, None] - reference_scores[None]).abs() <= SCORE_TOL)
+    cost = torch.where(compatible, differing, torch.full_like(differing, 1e9))
+    ours, theirs = linear_sum_assignment(cost.numpy())
+    bad = [(int(i), int(j)) for i, j in zip(ours, theirs) if not compatible[i, j] or differing[i, j] > 0]
+    assert not bad, f"{len(bad)} instances without an equal partner (e.g. ours {bad[0][0]})"
 
 
-def assert_same_instances(classes, masks, scores, reference_classes, reference_masks, reference_scores):
-    ours = canonical(classes, masks, scores)
-    theirs = canonical(reference_classes, reference_masks, reference_scores)
-    assert torch.equal(classes[ours], reference_classes[theirs])
-    assert torch.equal(masks[ours], reference_masks[theirs])
-    assert (scores[ours] - reference_scores[theirs]).abs().max() <= TOL
+def near_zero(logits: torch.Tensor) -> torch.Tensor:
+    """Points [N] where any query's mask logit (logits [Q,N]) is within TOL of 0."""
+    return (logits.abs() <= TOL).any(0)
 
 
 def test_fixture_is_the_official_commit(official):
@@ -158,9 +170,11 @@ def test_2d_final_instances_match(official, ours_2d, rows):
     logits = image_mask_logits(ours_2d.mask_logits[-1, 0], ours_2d.padded_hw, ours_2d.image_hw)  # [Q,H,W]
     masks, model_classes, scores = instances_from_logits(ours_2d.class_logits[-1, 0], logits.flatten(1))
     assert len(scores) == len(tensors["2d.instances.scores"]) == 100
+    ambiguous = near_zero(logits.flatten(1))
+    assert ambiguous.float().mean() < 0.01  # measured 0.24% of the pixels: not a loophole
     assert_same_instances(rows[model_classes], masks, scores,  # prepare_2d keeps 0-based labels
                           tensors["2d.instances.classes"], tensors["2d.instances.masks"].bool().flatten(1),
-                          tensors["2d.instances.scores"])
+                          tensors["2d.instances.scores"], ambiguous)
 
 
 def test_our_default_token_mode_does_not_reproduce_them(official, converted, rows):
@@ -177,7 +191,7 @@ def test_our_default_token_mode_does_not_reproduce_them(official, converted, row
     assert (out.class_logits[:, 0, :, :-1] - tensors["3d.class_logits"][..., rows]).abs().max() > 0.1
 
 
-def test_segmenter_gives_the_official_instances(official, converted):
+def test_segmenter_gives_the_official_instances(official, converted, ours_2d):
     """The public API on the converted checkpoint (one pass over all views, native size):
     ``segment_scene`` gives the official 3D instances and semantics, ``segment_image`` the
     official 2D instances (prepare_2d keeps every class: SKIP_CLASSES_2D is unset), in label ids."""
@@ -198,6 +212,7 @@ def test_segmenter_gives_the_official_instances(official, converted):
                           tensors["3d.instances.scores"])
     assert torch.equal(result.semantic, label_of_row[tensors["3d.semantic"]])
     image = segmenter.segment_image(tensors["2d.rgb"])
+    logits = image_mask_logits(ours_2d.mask_logits[-1, 0], ours_2d.padded_hw, ours_2d.image_hw)
     assert_same_instances(image.label_ids, image.masks.flatten(1), image.scores,
                           label_of_row[tensors["2d.instances.classes"]], tensors["2d.instances.masks"].bool().flatten(1),
-                          tensors["2d.instances.scores"])
+                          tensors["2d.instances.scores"], near_zero(logits.flatten(1)))
