@@ -224,3 +224,46 @@ def test_split_all_is_every_scene_folder(tmp_path):
     assert _scenes(tmp_path, "all") == ["scene0000_00", "scene0001_00"]
     with pytest.raises(InputError, match="no scene folders"):
         _scenes(tmp_path / "gt_instance", "all")
+
+
+def _files(folder):
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_two_gloo_processes_share_the_scenes_and_equal_one_process(prepared_s3dis, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from test_train_ddp import free_port
+
+    data, checkpoint = prepared_s3dis
+    args = ["evaluate", "--checkpoint", str(checkpoint), "--data", str(data), "--short-edge", "16"]
+    torch.set_num_threads(1)
+    assert main([*args, "--out", str(tmp_path / "one")]) == 0
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_addr=127.0.0.1",
+               "-m", "odinseg", *args, "--out", str(tmp_path / "two")]
+    run = subprocess.run(command[:4] + [f"--master_port={free_port()}"] + command[4:], capture_output=True,
+                         text=True, timeout=600, env=env)
+    assert run.returncode == 0, run.stderr[-3000:]
+    one, two = tmp_path / "one", tmp_path / "two"
+    for name in ("instance.json", "semantic.json"):
+        assert (two / name).read_bytes() == (one / name).read_bytes()
+    predictions = _files(one / "predictions")
+    assert len(predictions) > 4 and _files(two / "predictions") == predictions  # byte for byte
+    timing = json.loads((two / "timing.json").read_text())
+    assert {s: t["rank"] for s, t in timing.items()} == {"area_5_office_2": 0, "area_5_office_3": 1}  # i % 2
+    assert [t["rank"] for t in json.loads((one / "timing.json").read_text()).values()] == [0, 0]
+    assert not list(two.glob("timing.rank*.json"))  # merged by rank 0
+    # resume: rank 1's scene lost -> only it runs again, on rank 1; the scores are unchanged
+    for path in (two / "predictions").rglob("area_5_office_3*"):
+        path.unlink() if path.is_file() else None
+    stamp = (two / "predictions" / "instance" / "area_5_office_2.txt").stat().st_mtime_ns
+    run = subprocess.run(command[:4] + [f"--master_port={free_port()}"] + command[4:], capture_output=True,
+                         text=True, timeout=600, env=env)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert (two / "predictions" / "instance" / "area_5_office_2.txt").stat().st_mtime_ns == stamp
+    assert _files(two / "predictions") == predictions
+    assert (two / "instance.json").read_bytes() == (one / "instance.json").read_bytes()
+    assert set(json.loads((two / "timing.json").read_text())) == {"area_5_office_2", "area_5_office_3"}

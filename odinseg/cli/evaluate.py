@@ -175,15 +175,99 @@ def run_coco(args: argparse.Namespace, segmenter, out) -> int:
     return 0
 
 
-def run(args: argparse.Namespace) -> int:
+def _context(args: argparse.Namespace):
+    """This process's rank under torchrun (one process without it); the group uses gloo, as
+    the ranks exchange only a CPU flag, with a barrier that waits up to a day for the slowest."""
+    import os
+
+    from odinseg.errors import InputError
+    from odinseg.train.distributed import DistributedContext, init_distributed
+
+    if int(os.environ.get("WORLD_SIZE", "1") or 1) <= 1:
+        return DistributedContext()
+    if args.coco is not None:
+        raise InputError("evaluate --coco: runs in one process (start it without torchrun)")
+    import torch
+
+    kind = torch.device(args.device).type
+    if kind not in ("cpu", "cuda"):
+        raise InputError(f"--device {args.device}: under torchrun expected cpu or cuda (each rank takes cuda:LOCAL_RANK)")
+    return init_distributed(kind, backend="gloo", timeout_s=24 * 3600)
+
+
+def _rank_timing(context) -> str:
+    return "timing.json" if not context.distributed else f"timing.rank{context.rank}.json"
+
+
+def _run_scenes(args, segmenter, data, scenes, predictions, timing_path, remap: bool, rank: int) -> None:
+    """Segment ``scenes`` (skipping those whose prediction files exist), writing their
+    benchmark files and their timing entries (with this rank) to ``timing_path``."""
     import json
     import time
-    from pathlib import Path
 
     import torch
     from tqdm import tqdm
 
     from odinseg.data.scannet import read_scannet_scene
+    from odinseg.inference.outputs import write_submission
+
+    timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {}
+    cuda = segmenter.device.type == "cuda"
+    desc = "evaluating" if timing_path.name == "timing.json" else f"evaluating (rank {rank})"
+    for scene_id in tqdm(scenes, desc=desc, unit="scene", disable=None):
+        if all((predictions / kind / f"{scene_id}.txt").is_file() for kind in ("instance", "semantic")):
+            continue
+        scene = read_scannet_scene(data / scene_id, load_labels=False)
+        if args.max_frames is not None and scene.num_views > args.max_frames:
+            scene = scene.select_views(torch.from_numpy(official_frames(scene.num_views, args.max_frames)))
+        if cuda:
+            torch.cuda.reset_peak_memory_stats()
+        start = time.perf_counter()
+        result = segmenter.segment_scene(scene)
+        if cuda:
+            torch.cuda.synchronize()
+        seconds = time.perf_counter() - start
+        result = _map_to_21(result) if remap else result
+        write_submission(result, predictions)
+        timing[scene_id] = {"views": scene.num_views, "points": result.num_points, "seconds": round(seconds, 3),
+                            "peak_gpu_gib": round(torch.cuda.max_memory_allocated() / 2**30, 3) if cuda else None,
+                            "rank": rank}
+        timing_path.write_text(json.dumps(timing, indent=1) + "\n")
+
+
+def _merge_timing(out, scenes: list[str], world_size: int) -> None:
+    """Fold the per-rank ``timing.rank<r>.json`` into ``timing.json`` (rank 0, after the barrier;
+    earlier entries of timing.json stay unless a rank reran the scene), removing them."""
+    import json
+
+    path = out / "timing.json"
+    timing = json.loads(path.read_text()) if path.is_file() else {}
+    parts = sorted(out.glob("timing.rank*.json"))
+    if not parts:
+        return
+    for part in parts:
+        timing.update(json.loads(part.read_text()))
+    order = {scene: i for i, scene in enumerate(scenes)}
+    timing = dict(sorted(timing.items(), key=lambda item: (order.get(item[0], len(order)), item[0])))
+    path.write_text(json.dumps(timing, indent=1) + "\n")
+    for part in parts:
+        part.unlink()
+
+
+def run(args: argparse.Namespace) -> int:
+    from odinseg.train.distributed import shutdown_distributed
+
+    try:
+        return _run(args)
+    finally:
+        shutdown_distributed()
+
+
+def _run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import torch
+
     from odinseg.errors import InputError
     from odinseg.evaluation import InstanceEvaluator, SemanticEvaluator, get_benchmark
     from odinseg.evaluation.benchmarks import BENCHMARK_OF_CLASSES
@@ -194,7 +278,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from odinseg.evaluation.scannet_format import read_instance_prediction_arrays, read_int_file
     from odinseg.inference.api import load_model
-    from odinseg.inference.outputs import write_submission
+    from odinseg.train.distributed import all_reduce_sum
 
     if (args.data is None) == (args.coco is None) or (args.coco is None) != (args.images is None):
         raise InputError("evaluate: give --data DIR (3D, a prepared dataset) or --coco JSON --images DIR (2D)")
@@ -212,7 +296,11 @@ def run(args: argparse.Namespace) -> int:
         options["short_edge"] = None if not args.short_edge or args.coco is not None else args.short_edge
     if args.max_size < 1:
         raise InputError(f"--max-size: expected an integer >= 1, got {args.max_size}")
-    segmenter = load_model(args.checkpoint, device=args.device, **options)
+    context = _context(args)
+    device = args.device
+    if context.distributed and torch.device(device).type == "cuda":
+        device = str(context.device)  # cuda:LOCAL_RANK
+    segmenter = load_model(args.checkpoint, device=device, **options)
     if args.coco is not None:
         return run_coco(args, segmenter, out)
     classes = segmenter.classes
@@ -231,28 +319,28 @@ def run(args: argparse.Namespace) -> int:
             if not (folder / f"{scene}.txt").is_file():
                 raise InputError(f"{folder / (scene + '.txt')}: {kind} ground truth of {scene} not found")
     predictions = out / "predictions"
-    timing_path = out / "timing.json"
-    timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {}
     out.mkdir(parents=True, exist_ok=True)
-    cuda = torch.device(args.device).type == "cuda"
-    for scene_id in tqdm(scenes, desc="evaluating", unit="scene", disable=None):
-        if all((predictions / kind / f"{scene_id}.txt").is_file() for kind in ("instance", "semantic")):
-            continue
-        scene = read_scannet_scene(data / scene_id, load_labels=False)
-        if args.max_frames is not None and scene.num_views > args.max_frames:
-            scene = scene.select_views(torch.from_numpy(official_frames(scene.num_views, args.max_frames)))
-        if cuda:
-            torch.cuda.reset_peak_memory_stats()
-        start = time.perf_counter()
-        result = segmenter.segment_scene(scene)
-        if cuda:
-            torch.cuda.synchronize()
-        seconds = time.perf_counter() - start
-        result = _map_to_21(result) if remap else result
-        write_submission(result, predictions)
-        timing[scene_id] = {"views": scene.num_views, "points": result.num_points, "seconds": round(seconds, 3),
-                            "peak_gpu_gib": round(torch.cuda.max_memory_allocated() / 2**30, 3) if cuda else None}
-        timing_path.write_text(json.dumps(timing, indent=1) + "\n")
+    mine = scenes[context.rank::context.world_size]  # scene i runs on rank i % world
+    failure = None
+    try:
+        _run_scenes(args, segmenter, data, mine, predictions, out / _rank_timing(context), remap, context.rank)
+    except BaseException as error:  # noqa: BLE001 (the other ranks must not wait forever)
+        if not context.distributed:
+            raise
+        failure = error
+    if context.distributed:
+        failed = torch.zeros(context.world_size, dtype=torch.int64)
+        failed[context.rank] = int(failure is not None)
+        all_reduce_sum(failed)  # the barrier: every rank has written its scenes (or failed)
+        if failure is not None:
+            raise failure
+        if int(failed.sum()):
+            ranks = failed.nonzero()[:, 0].tolist()
+            raise InputError(f"evaluate: rank(s) {', '.join(map(str, ranks))} failed (see their errors); "
+                             f"rerun to resume, finished scenes are kept")
+        if not context.is_main:
+            return 0
+    _merge_timing(out, scenes, context.world_size)
     instance, semantic = InstanceEvaluator(benchmark), SemanticEvaluator(benchmark)
     for scene_id in scenes:
         gt = read_int_file(gt_dirs["instance"] / f"{scene_id}.txt")

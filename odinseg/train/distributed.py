@@ -53,11 +53,14 @@ def _env_int(name: str, default: int) -> int:
         raise InputError(f"environment variable {name}: expected an integer, got {value!r}") from None
 
 
-def init_distributed(device: str = "auto") -> DistributedContext:
+def init_distributed(device: str = "auto", *, backend: str | None = None,
+                     timeout_s: float | None = None) -> DistributedContext:
     """Join the torchrun process group if the environment describes one.
 
     device: "auto" (CUDA when available, else CPU), "cpu", "cuda". Each process uses
-    cuda:LOCAL_RANK on CUDA. Backend: nccl on CUDA, gloo on CPU.
+    cuda:LOCAL_RANK on CUDA. Backend: nccl on CUDA, gloo on CPU, unless ``backend`` names
+    one (``odinseg evaluate`` exchanges only CPU flags: gloo). timeout_s: how long a
+    collective (a barrier) waits for the slowest rank (default: torch's).
     """
     world_size = _env_int("WORLD_SIZE", 1)
     rank = _env_int("RANK", 0)
@@ -73,7 +76,11 @@ def init_distributed(device: str = "auto") -> DistributedContext:
     else:
         where = torch.device("cpu")
     if world_size > 1 and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if use_cuda else "gloo", rank=rank, world_size=world_size)
+        import datetime
+
+        extra = {} if timeout_s is None else {"timeout": datetime.timedelta(seconds=timeout_s)}
+        dist.init_process_group(backend=backend or ("nccl" if use_cuda else "gloo"), rank=rank,
+                                world_size=world_size, **extra)
     return DistributedContext(rank=rank, world_size=world_size, local_rank=local_rank, device=where)
 
 
