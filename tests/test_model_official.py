@@ -126,9 +126,10 @@ def test_official_mode_is_world_frame_ours_is_translation_invariant():
     assert (outputs["official"][0] - outputs["official"][1]).abs().max() > 1e-3
 
 
-def test_modes_differ_only_through_the_token_semantics():
+def test_modes_differ_only_through_the_token_semantics(monkeypatch):
     """Same weights: without holes or padding and with the scene at a multiple of 16 cm whose
-    internal origin is the world origin, both modes see identical tokens."""
+    internal origin is the world origin, both modes see identical tokens; what is left is how
+    levels under k voxels fill their neighbour lists (the coarse levels of this small scene)."""
     gen = torch.Generator().manual_seed(3)
     depth = 1.5 + 0.3 * torch.rand(2, 32, 64, generator=gen)
     K = torch.tensor([[40.0, 0, 31.5], [0, 40.0, 15.5], [0, 0, 1]]).expand(2, 3, 3).clone()
@@ -146,8 +147,13 @@ def test_modes_differ_only_through_the_token_semantics():
     batch.cam_to_world[:, :3, 3] -= origins[0].float()  # a multiple of 16 cm: exact, our origin now 0
     assert (valid_model._levels(batch, (32, 64))[1] == 0).all()
     with torch.no_grad():
-        torch.testing.assert_close(valid_model(batch).class_logits, official(batch).class_logits,
-                                   atol=1e-4, rtol=0)
+        theirs = official(batch).class_logits
+        assert (valid_model(batch).class_logits - theirs).abs().max() > 1e-3  # masked vs filled short lists
+        import odinseg.model.odin as odin_module
+
+        build = odin_module.build_voxel_level
+        monkeypatch.setattr(odin_module, "build_voxel_level", lambda *a, **kw: build(*a, **{**kw, "short_lists": "first"}))
+        torch.testing.assert_close(valid_model(batch).class_logits, theirs, atol=1e-4, rtol=0)
 
 
 def test_targets_without_points_are_the_real_readings():
@@ -205,3 +211,19 @@ def test_segmenter_scores_official_models_over_points():
     assert torch.equal(result.masks, masks[order])
     per_token = instances_from_logits(out.class_logits[-1, 0], out.mask_logits[0][-1])[2]
     assert (per_token.sort().values - scores.sort().values).abs().max() > 1e-4  # segments weigh differently
+
+
+def test_short_neighbour_lists_fill_with_the_first_voxel_only_in_official_mode():
+    """A level under k voxels (stride 32 here): official mode fills the missing slots with the
+    scene's first voxel (pointops2 knnquery), ours leaves them out (-1); tests/test_model_fusion.py
+    checks both semantics against a per-token reference."""
+    batch = holey_scene()
+    for mode, fill in (("official", "first"), ("valid", "mask")):
+        levels, _, _ = official_model(token_mode=mode)._levels(batch, (32, 64))
+        assert {level.short_lists for level in levels.values()} == {fill}
+        coarse = levels[32]
+        neighbors = coarse.neighbors(coarse.num_voxels + 3)
+        if mode == "official":
+            assert (neighbors >= 0).all() and (neighbors[:, -3:] == 0).all()  # one scene: voxel 0
+        else:
+            assert (neighbors[:, -3:] == -1).all() and (neighbors[:, :-3] >= 0).all()

@@ -119,6 +119,7 @@ class VoxelLevel:
     pixel_offsets: torch.Tensor
     voxel_xyz: torch.Tensor
     voxel_offsets: torch.Tensor
+    short_lists: str = "mask"
     _neighbors: dict[int, torch.Tensor] = field(default_factory=dict, repr=False)
 
     @property
@@ -126,10 +127,17 @@ class VoxelLevel:
         return int(self.voxel_xyz.shape[0])
 
     def neighbors(self, k: int) -> torch.Tensor:
-        """k nearest voxels of each voxel within its scene (itself first): [N,k], -1 = none."""
+        """k nearest voxels of each voxel within its scene (itself first): [N,k], -1 = none
+        ("mask"), or the scene's first voxel in those slots ("first", the official kNN)."""
         if k not in self._neighbors:
-            self._neighbors[k] = knn(self.voxel_xyz, self.voxel_xyz, k, query_offsets=self.voxel_offsets,
-                                     reference_offsets=self.voxel_offsets)[1]
+            found = knn(self.voxel_xyz, self.voxel_xyz, k, query_offsets=self.voxel_offsets,
+                        reference_offsets=self.voxel_offsets)[1]
+            if self.short_lists == "first":
+                # pointops2 knnquery_cuda_kernel.cu: every slot starts as (1e10, start), the
+                # scene's first point; slots no point displaces keep it after the heap sort
+                first = self.voxel_offsets[:-1].repeat_interleave(self.voxel_offsets.diff())
+                found = torch.where(found >= 0, found, first[:, None].to(found.dtype))
+            self._neighbors[k] = found
         return self._neighbors[k]
 
     def pool(self, pixel_feats: torch.Tensor) -> torch.Tensor:
@@ -159,12 +167,16 @@ def build_voxel_level(
     stride: int,
     voxel_size: float,
     dtype: torch.dtype,
+    short_lists: str = "mask",
 ) -> VoxelLevel:
     """Voxelize each scene's valid points of one stride.
 
     xyz: [V,h,w,3] internal-frame points (float64 preferred), valid: [V,h,w], view_offsets
-    [B+1]. Voxels never merge across scenes; they are numbered scene by scene.
+    [B+1]. Voxels never merge across scenes; they are numbered scene by scene. short_lists:
+    "mask" or "first" (see :class:`VoxelLevel`).
     """
+    if short_lists not in ("mask", "first"):
+        raise InputError(f"short_lists: expected 'mask' or 'first', got {short_lists!r}")
     views, h, w, _ = xyz.shape
     rows = xyz.reshape(-1, 3)
     valid_rows = valid.reshape(-1)
@@ -182,7 +194,8 @@ def build_voxel_level(
     safe_rows = torch.where(valid_rows[:, None], rows, torch.zeros((), dtype=rows.dtype, device=rows.device))
     return VoxelLevel(stride=stride, voxel_size=voxel_size, shape=(views, h, w),
                       pixel_xyz=safe_rows.to(dtype), pixel_valid=valid_rows, pixel_to_voxel=index,
-                      pixel_offsets=pixel_offsets, voxel_xyz=voxel_xyz, voxel_offsets=voxel_offsets)
+                      pixel_offsets=pixel_offsets, voxel_xyz=voxel_xyz, voxel_offsets=voxel_offsets,
+                      short_lists=short_lists)
 
 
 # ---------------------------------------------------------------------------- attention

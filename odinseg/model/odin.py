@@ -334,15 +334,17 @@ class ODIN(nn.Module):
             per_view = origins.repeat_interleave(batch.view_offsets.diff(), dim=0)  # [V,3]
             xyz = xyz - per_view[:, None, None, :]
         levels = {}
+        short_lists = "first" if official else "mask"  # the official knnquery fills short lists
         for stride in (4, 8, 16, 32):
             step = stride // 4  # the stride-s sample of a cell is the stride-4 sample at (step*i, step*j)
             levels[stride] = build_voxel_level(
                 xyz[:, ::step, ::step], valid[:, ::step, ::step], batch.view_offsets, stride=stride,
-                voxel_size=self.config.fusion.voxel_size(stride), dtype=self.dtype)
+                voxel_size=self.config.fusion.voxel_size(stride), dtype=self.dtype, short_lists=short_lists)
         sensor_targets = None
         if official and batch.points is None:
             sensor_targets = build_voxel_level(xyz, readings, batch.view_offsets, stride=4,
-                                               voxel_size=self.config.fusion.voxel_size(4), dtype=self.dtype)
+                                               voxel_size=self.config.fusion.voxel_size(4), dtype=self.dtype,
+                                               short_lists=short_lists)
         return levels, origins, sensor_targets
 
     def _features_3d(self, batch: SceneBatch) -> ODINFeatures:
