@@ -247,3 +247,76 @@ def test_chunked_error_bound_with_spread_out_block():
     points = torch.cat([cluster, cluster.flip(0) + torch.tensor([1000.0, 0.0, 0.0])])
     assert_same(knn(points, points, 8, backend="chunked"),
                 knn(points, points, 8, backend="brute"))
+
+
+def official_heap_knn(points, k, offsets):
+    """The official pointops2 knnquery (libs/pointops2/src/knnquery/knnquery_cuda_kernel.cu),
+    re-derived: per query, a max-heap of k (key, index) slots all starting as (1e10, the
+    scene's first row); the scene's rows in index order each replace the root when strictly
+    nearer (float32 keys), then sift down; finally a heap sort. Written from the algorithm."""
+    xyz = points.to(torch.float32).tolist()
+    bounds = offsets.tolist()
+    out = []
+    for start, end in zip(bounds, bounds[1:]):
+        for q in range(start, end):
+            key, idx = [1e10] * k, [start] * k
+            for i in range(start, end):
+                d = [torch.tensor(a, dtype=torch.float32) - torch.tensor(b, dtype=torch.float32)
+                     for a, b in zip(xyz[q], xyz[i])]
+                d2 = float(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+                if d2 < key[0]:
+                    key[0], idx[0] = d2, i
+                    _sift_down(key, idx, k)
+            for last in range(k - 1, 0, -1):
+                key[0], key[last], idx[0], idx[last] = key[last], key[0], idx[last], idx[0]
+                _sift_down(key, idx, last)
+            out.append(list(zip(key, idx)))
+    return out
+
+
+def _sift_down(key, idx, size):
+    root = 0
+    while 2 * root + 1 < size:
+        child = 2 * root + 1
+        if child + 1 < size and key[child + 1] > key[child]:
+            child += 1
+        if key[root] > key[child]:
+            return
+        key[root], key[child], idx[root], idx[child] = key[child], key[root], idx[child], idx[root]
+        root = child
+
+
+def test_lattice_ties_against_the_official_heap():
+    """On an exact lattice (every key exact in float32, ties everywhere) with duplicates and
+    shuffled rows: our lists hold the same k keys as the official heap's in every row, and the
+    same rows wherever the k-th key does not tie with the (k+1)-th. Where it does, we keep the
+    lowest indices; the official heap does NOT: a strictly nearer row evicts the heap's root,
+    which among equal largest keys is whichever the sift-down left there, not the highest
+    index (measured: 48 of 84 rows here hold another of the tied rows). docs/geometry.md."""
+    g = torch.Generator().manual_seed(5)
+    grid = torch.stack(torch.meshgrid(torch.arange(4), torch.arange(4), torch.arange(3), indexing="ij"), -1)
+    cloud = grid.reshape(-1, 3).double() * 0.25
+    cloud = torch.cat([cloud, cloud[:6]])[torch.randperm(54, generator=g)]  # 6 exact duplicates
+    second = cloud[:30] + 2.0  # a second scene of the same lattice
+    points, offsets = torch.cat([cloud, second]), torch.tensor([0, 54, 84])
+    k = 10
+    heap = official_heap_knn(points, k, offsets)
+    scene = [(0, 54) if r < 54 else (54, 84) for r in range(84)]
+    keys = [sorted(((points[s:e] - points[r]) ** 2).sum(1).tolist()) for r, (s, e) in enumerate(scene)]
+    boundary = [keys[r][k - 1] == keys[r][k] for r in range(84)]
+    assert sum(boundary) > 40  # the tie-break decides membership in most rows
+    differ = 0
+    for backend in ["brute", *FAST_BACKENDS]:
+        d, i = knn(points, points, k, query_offsets=offsets, reference_offsets=offsets, backend=backend)
+        for row in range(len(points)):
+            ours, theirs = set(i[row].tolist()), {j for _, j in heap[row]}
+            assert d[row].pow(2).tolist() == pytest.approx([key for key, _ in heap[row]], abs=1e-12)
+            start, end = scene[row]
+            tied = [j for j in range(start, end) if float(((points[j] - points[row]) ** 2).sum()) == keys[row][k - 1]]
+            assert ours == {j for j in range(start, end)
+                            if float(((points[j] - points[row]) ** 2).sum()) < keys[row][k - 1]} | set(
+                tied[: k - sum(1 for v in keys[row][:k] if v < keys[row][k - 1])])  # lowest tied indices
+            if not boundary[row]:
+                assert ours == theirs, (backend, row)
+            differ += ours != theirs
+    assert differ == 4 * 48  # the official heap keeps other tied rows (same in every backend)
