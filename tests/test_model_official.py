@@ -227,3 +227,29 @@ def test_short_neighbour_lists_fill_with_the_first_voxel_only_in_official_mode()
             assert (neighbors >= 0).all() and (neighbors[:, -3:] == 0).all()  # one scene: voxel 0
         else:
             assert (neighbors[:, -3:] == -1).all() and (neighbors[:, :-3] >= 0).all()
+
+
+def test_official_mode_batch_of_two_equals_each_scene_alone():
+    """Two scenes in one batch (3 and 2 views, their own shifts and target points) give each
+    scene's one-scene outputs: voxels, kNN, the short-list fill (each scene's own first voxel;
+    the coarse levels here are under k voxels), GroupNorms and the decoder stay per scene.
+    float64: equal up to summation order (measured 1.6e-14 on logits of magnitude 1.6; bound 1e-10)."""
+    a = holey_scene(3, seed=0, shift=(0.4, -0.2, 0.0), points=40)
+    b = holey_scene(2, seed=1, shift=(-1.3, 0.9, 0.2), points=30)
+    batch = SceneBatch(rgb=torch.cat([a.rgb, b.rgb]), depth=torch.cat([a.depth, b.depth]),
+                       intrinsics=torch.cat([a.intrinsics, b.intrinsics]),
+                       cam_to_world=torch.cat([a.cam_to_world, b.cam_to_world]),
+                       view_offsets=torch.tensor([0, 3, 5]), points=torch.cat([a.points, b.points]),
+                       point_offsets=torch.tensor([0, 40, 70]))
+    model = official_model().double()
+    levels, _, _ = model._levels(batch, (32, 64))
+    coarse = levels[32]
+    assert coarse.voxel_offsets.diff().max() < 8  # short lists in both scenes: filled per scene
+    fill = coarse.neighbors(8)[:, -1]
+    assert fill.tolist() == [0] * int(coarse.voxel_offsets[1]) + [int(coarse.voxel_offsets[1])] * int(
+        coarse.voxel_offsets.diff()[1])
+    with torch.no_grad():
+        both, alone = model(batch), [model(a), model(b)]
+    for scene, out in enumerate(alone):
+        torch.testing.assert_close(both.class_logits[:, scene], out.class_logits[:, 0], atol=1e-10, rtol=0)
+        torch.testing.assert_close(both.mask_logits[scene], out.mask_logits[0], atol=1e-10, rtol=0)
