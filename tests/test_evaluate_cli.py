@@ -267,3 +267,26 @@ def test_two_gloo_processes_share_the_scenes_and_equal_one_process(prepared_s3di
     assert _files(two / "predictions") == predictions
     assert (two / "instance.json").read_bytes() == (one / "instance.json").read_bytes()
     assert set(json.loads((two / "timing.json").read_text())) == {"area_5_office_2", "area_5_office_3"}
+
+
+def test_a_failing_rank_stops_every_rank_with_its_name(prepared_s3dis, tmp_path):
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    from test_train_ddp import free_port
+
+    data, checkpoint = prepared_s3dis
+    broken = tmp_path / "data"
+    shutil.copytree(data, broken)
+    shutil.rmtree(broken / "area_5_office_3" / "depth")  # rank 1's scene cannot be read
+    run = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
+                          "--master_addr=127.0.0.1", f"--master_port={free_port()}", "-m", "odinseg", "evaluate",
+                          "--checkpoint", str(checkpoint), "--data", str(broken), "--short-edge", "16", "--out",
+                          str(tmp_path / "run")], capture_output=True, text=True, timeout=600,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert run.returncode != 0
+    assert "evaluate: rank(s) 1 failed (see their errors)" in run.stderr, run.stderr[-3000:]
+    assert (tmp_path / "run" / "predictions" / "instance" / "area_5_office_2.txt").is_file()  # rank 0's is kept
+    assert not (tmp_path / "run" / "instance.json").exists()
