@@ -26,14 +26,20 @@ def test_quick_start_has_install_and_test_lines():
     assert lines[1].startswith("pip install ") and "pytest" in lines[1]
 
 
-def test_ci_runs_the_readme_test_line():
+def test_ci_runs_both_readme_lines_in_a_fresh_venv():
     script = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
-    # .ci/run extracts the line itself; check its extraction gives the README's line.
+    # .ci/run extracts the lines itself; check its extraction gives the README's two lines.
     extraction = script.split("<<'PY'\n", 1)[1].split("\nPY\n", 1)[0]
     out = subprocess.run([sys.executable, "-c", extraction], cwd=ROOT, capture_output=True,
-                         text=True, check=True).stdout.strip()
-    assert out == quick_start_lines()[1]
+                         text=True, check=True).stdout.strip().splitlines()
+    assert out == quick_start_lines()
+    # both run verbatim, in a venv made in a temporary folder whose bin comes first on PATH
+    assert 'bash -euo pipefail -c "$install_line"' in script
     assert 'bash -euo pipefail -c "$test_line"' in script
+    assert script.index("$install_line\"") < script.index("$test_line\"")
+    assert 'python3 -m venv "$venv"' in script and "mktemp -d" in script
+    assert 'PATH="$venv/bin:$PATH"' in script
+    assert script.splitlines()[1:20] and "set -euo pipefail" in script
 
 
 def test_import_is_cheap():
