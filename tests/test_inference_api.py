@@ -227,3 +227,32 @@ def test_export_checkpoint_writes_a_shippable_folder(tmp_path, checkpoint, segme
         assert torch.equal(tensor, segmenter.model.state_dict()[name])
     with pytest.raises(InputError, match="no trained weights"):
         export_checkpoint("odin_tiny", tmp_path / "x")
+
+
+def test_model_size_and_where_it_came_from(tmp_path, checkpoint):
+    shipped = export_checkpoint(checkpoint, tmp_path / "shipped", short_edge=120)
+    loaded = load_model(shipped)
+    assert loaded.model_size(480, 640) == (120, 160) and loaded.model_size(120, 160) == (120, 160)
+    assert loaded.model_size(100, 90) == (100, 90)  # never upscaled
+    assert loaded.describe_model_size(480, 640) == (
+        f"model input: views at 160x120 (from 640x480), short_edge 120 from the checkpoint's "
+        f"{shipped / 'inference.yaml'}")
+    assert load_model(shipped, short_edge=None).describe_model_size(480, 640) == (
+        "model input: views at 640x480, native size from the options")
+    plain = load_model(checkpoint)  # no inference.yaml: the SegmenterConfig default
+    assert not (checkpoint / "inference.yaml").exists()
+    assert plain.describe_model_size(480, 640).endswith("views at 320x240 (from 640x480), short_edge 240 "
+                                                        "from the default")
+
+
+def test_shipped_model_sees_160x120_for_640x480():
+    # README / MODEL_CARD say so: the shipped inference.yaml's short_edge is 120
+    import yaml
+
+    from odinseg.checkpoint import resolve_checkpoint
+
+    folder = resolve_checkpoint(None)
+    assert yaml.safe_load((folder / "inference.yaml").read_text())["short_edge"] == 120
+    root = Path(__file__).resolve().parents[1]
+    assert "160x120" in (root / "README.md").read_text() and "short_edge: 120" in (root / "README.md").read_text()
+    assert "160x120" in (root / "MODEL_CARD.md").read_text()

@@ -56,6 +56,7 @@ def test_scannet_folder_writes_every_output(tmp_path, checkpoint, scene, capsys)
     assert segment([str(folder), "--out", str(out)], checkpoint) == 0
     printed = capsys.readouterr().out
     assert f"viewer: {(out / 'viewer.html').resolve()}" in printed
+    assert "model input: views at 48x36, native size from the option --short-edge 0\n" in printed
     names = {p.name for p in out.iterdir()}
     assert names == {"instances.ply", "semantic.ply", "predictions.json", "scannet", "overlays", "viewer.html"}
     predictions = json.loads((out / "predictions.json").read_text())
@@ -91,7 +92,10 @@ def test_image_in_2d_mode(tmp_path, checkpoint, scene, capsys):
     image = tmp_path / "photo.png"
     cv2.imwrite(str(image), scene.rgb[0].permute(1, 2, 0).numpy()[..., ::-1])
     out = tmp_path / "photo_out"
-    assert segment([str(image), "--out", str(out)], checkpoint) == 0
+    assert main(["segment", str(image), "--out", str(out), "--checkpoint", str(checkpoint),
+                 "--short-edge", "24"]) == 0
+    assert "model input: views at 32x24 (from 48x36), short_edge 24 from the option --short-edge 24\n" \
+        in capsys.readouterr().out
     assert {p.name for p in out.iterdir()} == {"overlay.png", "instances.png", "semantic.png", "predictions.json"}
     index = cv2.imread(str(out / "instances.png"), cv2.IMREAD_UNCHANGED)
     assert index.shape == (36, 48) and index.dtype == np.uint16

@@ -78,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
         for n, index in enumerate(range(args.scene, args.scene + args.scenes)):
             with tqdm(total=args.frames, desc=f"rendering demo scene {index}", unit="view", disable=None) as bar:
                 scene = generate(index, DEMO_SEED, config, progress=bar.update).scene
+            if n == 0:
+                print(segmenter.describe_model_size(scene.height, scene.width))
             result = segmenter.segment_scene(scene, progress=True)
             if n == 0:
                 write_scene_outputs(result, scene.rgb, staging, min_score=args.min_score,

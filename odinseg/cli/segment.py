@@ -29,7 +29,8 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     parser.add_argument("--short-edge", type=int, default=None, metavar="PX",
                         help="downscale views so the shorter edge has PX pixels before the model "
-                             "(0 = native size; default: the checkpoint's setting, else 240)")
+                             "(0 = native size; default: the checkpoint's inference.yaml, 120 for the "
+                             "shipped model, else 240); the run prints the size the model sees")
     parser.add_argument("--views-per-pass", type=int, default=None, metavar="N",
                         help="most views the model sees at once; longer scenes run in interleaved "
                              "passes that are merged (default 30; 0 = all views in one pass, the "
@@ -217,7 +218,12 @@ def load_segmenter(args: argparse.Namespace, **extra):
         options["short_edge"] = args.short_edge or None
     if args.views_per_pass is not None:
         options["views_per_pass"] = args.views_per_pass
-    return load_model(args.checkpoint, device=args.device, class_names=class_names_option(args), **options)
+    segmenter = load_model(args.checkpoint, device=args.device, class_names=class_names_option(args), **options)
+    if args.short_edge is not None:
+        segmenter.config_sources["short_edge"] = f"the option --short-edge {args.short_edge}"
+    if args.views_per_pass is not None:
+        segmenter.config_sources["views_per_pass"] = f"the option --views-per-pass {args.views_per_pass}"
+    return segmenter
 
 
 def summarize_scene(result, min_score: float, shown: int = 10) -> list[str]:
@@ -321,6 +327,7 @@ def run(args: argparse.Namespace) -> int:
                 frame_ids = scene.frame_ids or list(range(scene.num_views))
                 images = [(str(i), scene.rgb[v].permute(1, 2, 0).numpy()) for v, i in enumerate(frame_ids)]
             segmenter = load_segmenter(args, score_threshold=args.score_threshold)
+            print(segmenter.describe_model_size(*images[0][1].shape[:2]))
             lines = _segment_frames_2d(segmenter, images, staging, args.min_score)
         else:
             scene, alignment = read_input_scene(args, source, options, load_mesh=not args.no_mesh)
@@ -328,6 +335,7 @@ def run(args: argparse.Namespace) -> int:
                 write_json(staging / "alignment.json", alignment)
             config = deployment_config(args)
             segmenter = load_segmenter(args, score_threshold=args.score_threshold)
+            print(segmenter.describe_model_size(scene.height, scene.width))
             result, extra = segment_3d(args, segmenter, scene)
             write_scene_outputs(result, scene.rgb, staging, min_score=args.min_score,
                                 max_overlays=args.max_overlays, submission=bool(scene.scene_id), config=config)

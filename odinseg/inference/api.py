@@ -183,11 +183,26 @@ class Segmenter:
                 classes = custom_classes(class_names)
         self.classes = classes
         self.config = config or SegmenterConfig()
+        # where each setting came from (load_model fills it: "inference.yaml of <folder>", "option")
+        self.config_sources: dict[str, str] = {}
         if self.config.views_per_pass < 0:
             raise InputError(f"views_per_pass: expected >= 0 (0 = all views in one pass), "
                              f"got {self.config.views_per_pass}")
         # wall/floor (any class not evaluated as instances) never become instances
         self.ignore_classes = classes.stuff_classes
+
+    def model_size(self, height: int, width: int) -> tuple[int, int]:
+        """(height, width) of a height x width view as the model sees it (``short_edge``)."""
+        return _resized_hw(height, width, self.config.short_edge)
+
+    def describe_model_size(self, height: int, width: int) -> str:
+        """One line: the views' size as the model sees them and where that size came from."""
+        h, w = self.model_size(height, width)
+        short_edge = self.config.short_edge
+        source = self.config_sources.get("short_edge", "the default")
+        setting = "native size" if short_edge is None else f"short_edge {short_edge}"
+        size = f"{w}x{h}" + ("" if (h, w) == (height, width) else f" (from {width}x{height})")
+        return f"model input: views at {size}, {setting} from {source}"
 
     # ------------------------------------------------------------------ shared
 
@@ -331,20 +346,29 @@ def load_model(folder_or_preset: str | Path | None = None, *, device: str | torc
     config.yaml, classes.json), a preset name (``"odin_tiny"``..., random weights) or, with
     None, the shipped model. ``class_names``: the label set of an open-vocabulary model (see
     :class:`Segmenter`). ``options`` are :class:`SegmenterConfig` fields; they override
-    the folder's optional ``inference.yaml`` (the settings that suit that model)."""
+    the folder's optional ``inference.yaml`` (the settings that suit that model).
+    ``Segmenter.config_sources`` records where each setting came from (``"the options"`` for
+    ``options``; :meth:`Segmenter.describe_model_size` prints it)."""
+    import yaml
+
     from odinseg.config import config_from_dict, config_to_dict, load_config
 
     model, classes, folder = checkpoint.build_model(folder_or_preset)
-    config = SegmenterConfig()
+    config, sources = SegmenterConfig(), {}
     if folder is not None and (folder / checkpoint.INFERENCE_FILE).is_file():
         config = load_config(folder / checkpoint.INFERENCE_FILE, SegmenterConfig)
+        with open(folder / checkpoint.INFERENCE_FILE, encoding="utf-8") as f:
+            written = yaml.safe_load(f) or {}
+        sources = {name: f"the checkpoint's {folder / checkpoint.INFERENCE_FILE}" for name in written}
     unknown = sorted(set(options) - set(config_to_dict(config)))
     if unknown:
         raise InputError(f"{unknown[0]}: not a Segmenter option (expected one of "
                          f"{', '.join(config_to_dict(config))})")
     config = dataclasses.replace(config, **options) if options else config
     config_from_dict(SegmenterConfig, config_to_dict(config))  # type-checks the overrides
-    return Segmenter(model, classes, config=config, device=device, class_names=class_names)
+    segmenter = Segmenter(model, classes, config=config, device=device, class_names=class_names)
+    segmenter.config_sources = {**sources, **{name: "the options" for name in options}}
+    return segmenter
 
 
 def export_checkpoint(source: str | Path, destination: str | Path, *, half: bool = True,
