@@ -229,10 +229,13 @@ def load_segmenter(args: argparse.Namespace, **extra):
 def summarize_scene(result, min_score: float, shown: int = 10) -> list[str]:
     """Lines describing a 3D result (the strongest instances first)."""
     strong = result.filter(min_score)
-    counts = strong.masks.sum(1).tolist()
+    counts = strong.assigned_counts().tolist()  # as instances.ply and the viewer count them
     lines = [f"{result.scene_id or 'scene'}: {result.num_views} views, {result.num_points} target points, "
              f"{strong.num_instances} instances scoring >= {min_score:g} "
              f"({result.num_instances} in predictions.json)"]
+    if strong.num_instances:
+        lines.append("   id label            score  points (each point to its best instance, as in "
+                     "instances.ply and the viewer)")
     for k, (name, score) in enumerate(zip(strong.label_names()[:shown], strong.scores.tolist())):
         lines.append(f"  {k + 1:3d} {name:<16} {score:.2f}  {counts[k]} points")
     if strong.num_instances > shown:
@@ -307,14 +310,22 @@ def read_input_scene(args: argparse.Namespace, source: Path, options: dict, *, l
 
 def run(args: argparse.Namespace) -> int:
     from odinseg.checkpoint import resolve_checkpoint
-    from odinseg.data.formats import detect_format, read_image, read_scene
+    from odinseg.data.formats import (
+        detect_format,
+        detect_format_or_none,
+        read_color_frames,
+        read_image,
+    )
     from odinseg.errors import InputError
     from odinseg.inference.outputs import write_json, write_scene_outputs
 
     check_classes_option(args, resolve_checkpoint(args.checkpoint))  # fails before any reading
     options = reader_arguments(args)
     source = Path(args.input)
-    kind = detect_format(source)
+    if args.mode == "2d" and source.is_dir() and (source / "color").is_dir():
+        kind = detect_format_or_none(source) or "plain"  # 2D needs only color/ (no intrinsics.txt)
+    else:
+        kind = detect_format(source)
     mode = args.mode if args.mode != "auto" else ("2d" if kind == "image" else "3d")
     if args.stride < 1 or (args.frames is not None and args.frames < 1):
         raise InputError("--stride / --frames: expected integers >= 1")
@@ -323,9 +334,7 @@ def run(args: argparse.Namespace) -> int:
             if kind == "image":
                 images = [(source.name, read_image(source))]
             else:
-                scene = read_scene(source, load_mesh=False, **options)
-                frame_ids = scene.frame_ids or list(range(scene.num_views))
-                images = [(str(i), scene.rgb[v].permute(1, 2, 0).numpy()) for v, i in enumerate(frame_ids)]
+                images = read_color_frames(source, **options)  # colour only where the layout allows
             segmenter = load_segmenter(args, score_threshold=args.score_threshold)
             print(segmenter.describe_model_size(*images[0][1].shape[:2]))
             lines = _segment_frames_2d(segmenter, images, staging, args.min_score)

@@ -10,8 +10,8 @@ Colour (:func:`read_color_image`) -> [H,W,3] uint8 RGB from any PIL-readable fil
   once in a warning; ``upright=True`` (a single image in 2D mode) rotates as a viewer would;
 - a missing, corrupt or truncated file, or a float image, is an InputError naming the file.
 
-Depth (:func:`read_depth_image`) -> [H,W] float32 metres, 0 = no reading: a 16-bit PNG/TIFF
-(or a 32-bit integer image) or an integer ``.npy`` holds ``depth_scale`` units per metre
+Depth (:func:`read_depth_image`) -> [H,W] float32 metres, 0 = no reading: a 16-bit PNG, TIFF
+or PGM (or a 32-bit integer image), a 16-bit PPM / PNM whose three channels are equal or an integer ``.npy`` holds ``depth_scale`` units per metre
 (default 1000, millimetres); a float TIFF or float ``.npy`` holds metres unless
 ``depth_scale`` is given (then it holds that many units per metre, e.g. 1000 for float
 millimetres). OpenEXR is refused with the conversions that work (the OpenCV wheels are built
@@ -84,6 +84,27 @@ def read_png16(path: Path, what: str = "depth") -> np.ndarray:
     return np.asarray(image).astype(np.uint16)
 
 
+def _netpbm_grey(path: Path) -> np.ndarray:
+    """A 16-bit PPM / PNM depth file -> [H,W] uint16 (PIL keeps only 8 bits of a 16-bit PPM).
+    A PPM holds three channels: accepted as depth only when they are equal (grey)."""
+    import cv2
+
+    if not path.is_file():
+        raise InputError(f"{path}: depth file not found")
+    array = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if array is None:
+        raise InputError(f"{path}: unreadable PPM / PNM depth")
+    if array.dtype != np.uint16:
+        raise InputError(f"{path}: depth must be a 16-bit image, got {array.dtype} (an 8-bit picture of "
+                         "depth holds no metres)")
+    if array.ndim == 3:
+        if not (np.array_equal(array[..., 0], array[..., 1]) and np.array_equal(array[..., 0], array[..., 2])):
+            raise InputError(f"{path}: a colour PPM is not depth (expected three equal 16-bit channels, "
+                             "or a single-channel 16-bit PGM / PNG / TIFF)")
+        array = array[..., 0]
+    return np.ascontiguousarray(array)
+
+
 def _depth_array(path: Path) -> np.ndarray:
     """The raw [H,W] array of a depth file, integer or float."""
     suffix = path.suffix.lower()
@@ -97,6 +118,8 @@ def _depth_array(path: Path) -> np.ndarray:
             array = np.load(path, allow_pickle=False)
         except (OSError, ValueError, EOFError) as error:
             raise InputError(f"{path}: unreadable .npy depth ({error})") from None
+    elif suffix in (".ppm", ".pnm"):
+        array = _netpbm_grey(path)
     else:
         image = open_image(path)
         if image.mode not in (*PNG16_MODES, "I", "F"):

@@ -143,7 +143,8 @@ class Scene:
     Target points (mesh vertices): ``points [M,3] float32``; with them optionally
     ``colors [M,3] uint8``, ``normals [M,3] float32``, ``segments [M] int64``,
     ``semantic_points [M] int64``, ``instance_points [M] int64``.
-    ``frame_ids[v]`` is the dataset frame number of view v.
+    ``frame_ids[v]`` is the dataset frame number of view v; ``frame_names[v]`` (optional) its
+    name as the capture spells it (a file stem such as ``00042``: overlays keep its zeros).
     """
 
     rgb: torch.Tensor
@@ -161,6 +162,7 @@ class Scene:
     scene_id: str = ""
     classes: ClassList | None = None
     frame_ids: list[int] | None = None
+    frame_names: list[str] | None = None
 
     def __post_init__(self) -> None:
         self.rgb = _as_tensor("rgb", self.rgb, "uint8")
@@ -207,6 +209,11 @@ class Scene:
             self.frame_ids = [int(i) for i in self.frame_ids]
             if len(self.frame_ids) != num_views:
                 raise InputError(f"frame_ids: expected {num_views} ids (one per view), got {len(self.frame_ids)}")
+        if self.frame_names is not None:
+            self.frame_names = [str(name) for name in self.frame_names]
+            if len(self.frame_names) != num_views:
+                raise InputError(f"frame_names: expected {num_views} names (one per view), "
+                                 f"got {len(self.frame_names)}")
 
     def _validate_points(self, device: torch.device) -> None:
         if self.points is None:
@@ -303,6 +310,8 @@ class Scene:
         changes = {name: getattr(self, name)[index] for name in _VIEW_FIELDS if getattr(self, name) is not None}
         if self.frame_ids is not None:
             changes["frame_ids"] = [self.frame_ids[i] for i in index.tolist()]
+        if self.frame_names is not None:
+            changes["frame_names"] = [self.frame_names[i] for i in index.tolist()]
         return self._derived(**changes)
 
     def __getitem__(self, key: int | slice | Sequence[int] | torch.Tensor) -> Scene:

@@ -1,4 +1,9 @@
-"""Camera and world conventions as explicit transforms (numpy, float64).
+"""Camera and world conventions as explicit transforms (computed in numpy float64).
+
+Every function returns the type it was given: numpy arrays (or lists) in -> numpy float64
+out; torch tensors in -> torch tensors out, on the first tensor's device, floating results in
+its floating dtype (float32 in -> float32 out; the arithmetic is float64 either way).
+Tensors that need grad are refused (these are data conversions, not differentiable ops).
 
 odinseg's :class:`odinseg.data.Scene` is OpenCV camera-to-world in metres: camera x right,
 y down, z forward (the direction of view); pixel (u, v) has its centre at integer
@@ -16,6 +21,8 @@ silently wrong scene, so each reader converts with the functions here:
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 
@@ -46,6 +53,46 @@ Y_UP_TO_Z_UP = np.array([[1.0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 
 QUATERNION_NORM_TOLERANCE = 1e-3
 
 
+def _is_tensor(value) -> bool:
+    return type(value).__module__.split(".", 1)[0] == "torch" and hasattr(value, "detach")
+
+
+def _same_type(function):
+    """Run ``function`` on numpy; when any argument is a torch tensor, give tensors back."""
+    @functools.wraps(function)
+    def wrapper(*args, **kwargs):
+        tensors = [a for a in (*args, *kwargs.values()) if _is_tensor(a)]
+        if not tensors:
+            return function(*args, **kwargs)
+        import torch
+
+        for tensor in tensors:
+            if tensor.requires_grad:
+                raise InputError(f"{function.__name__}: got a tensor that requires grad; these "
+                                 "conversions are not differentiable (pass tensor.detach())")
+        first = tensors[0]
+        float_dtype = first.dtype if first.dtype.is_floating_point else torch.float64
+
+        def to_numpy(value):
+            return value.detach().cpu().numpy() if _is_tensor(value) else value
+
+        def to_torch(value):
+            if isinstance(value, tuple):
+                return tuple(to_torch(v) for v in value)
+            if isinstance(value, np.ndarray):
+                tensor = torch.from_numpy(np.ascontiguousarray(value))
+                if tensor.dtype.is_floating_point:
+                    tensor = tensor.to(float_dtype)
+                return tensor.to(first.device)
+            return value
+
+        result = function(*(to_numpy(a) for a in args), **{k: to_numpy(v) for k, v in kwargs.items()})
+        return to_torch(result)
+
+    return wrapper
+
+
+@_same_type
 def opengl_to_opencv(c2w: np.ndarray) -> np.ndarray:
     """OpenGL camera-to-world [...,4,4] -> OpenCV camera-to-world (same camera, same world).
 
@@ -55,11 +102,13 @@ def opengl_to_opencv(c2w: np.ndarray) -> np.ndarray:
     return np.asarray(c2w, dtype=np.float64) @ OPENGL_TO_OPENCV
 
 
+@_same_type
 def opencv_to_opengl(c2w: np.ndarray) -> np.ndarray:
     """OpenCV camera-to-world [...,4,4] -> OpenGL camera-to-world (the inverse of the above)."""
     return np.asarray(c2w, dtype=np.float64) @ OPENGL_TO_OPENCV
 
 
+@_same_type
 def invert_rigid(T: np.ndarray) -> np.ndarray:
     """[R | t] [...,4,4] -> [R^T | -R^T t]: c2w <-> w2c, exact for rigid transforms."""
     T = np.asarray(T, dtype=np.float64)
@@ -71,18 +120,21 @@ def invert_rigid(T: np.ndarray) -> np.ndarray:
     return out
 
 
+@_same_type
 def quaternion_xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
     """[...,4] (x, y, z, w) -> (w, x, y, z)."""
     q = np.asarray(q, dtype=np.float64)
     return np.concatenate([q[..., 3:], q[..., :3]], -1)
 
 
+@_same_type
 def quaternion_wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
     """[...,4] (w, x, y, z) -> (x, y, z, w)."""
     q = np.asarray(q, dtype=np.float64)
     return np.concatenate([q[..., 1:], q[..., :1]], -1)
 
 
+@_same_type
 def quaternion_to_matrix(q: np.ndarray, *, order: str = "xyzw", source: str = "quaternion",
                          tolerance: float = QUATERNION_NORM_TOLERANCE) -> np.ndarray:
     """Unit quaternions [...,4] in ``order`` ("xyzw" or "wxyz") -> rotations [...,3,3].
@@ -112,6 +164,7 @@ def quaternion_to_matrix(q: np.ndarray, *, order: str = "xyzw", source: str = "q
     ], -2)
 
 
+@_same_type
 def pose_from_translation_quaternion(t: np.ndarray, q: np.ndarray, *, order: str = "xyzw",
                                      source: str = "pose") -> np.ndarray:
     """Translations [...,3] and quaternions [...,4] -> [...,4,4] transforms [R(q) | t]."""
@@ -124,6 +177,7 @@ def pose_from_translation_quaternion(t: np.ndarray, q: np.ndarray, *, order: str
     return T
 
 
+@_same_type
 def axis_angle_to_matrix(r: np.ndarray) -> np.ndarray:
     """Rotation vectors [...,3] (axis * angle, radians) -> rotations [...,3,3] (Rodrigues)."""
     r = np.asarray(r, dtype=np.float64)
@@ -137,11 +191,13 @@ def axis_angle_to_matrix(r: np.ndarray) -> np.ndarray:
     return eye + np.sin(angle) * cross + (1 - np.cos(angle)) * (cross @ cross)
 
 
+@_same_type
 def y_up_to_z_up(T: np.ndarray) -> np.ndarray:
     """A pose or point transform [...,4,4] in a y-up world -> the same in a z-up world."""
     return Y_UP_TO_Z_UP @ np.asarray(T, dtype=np.float64)
 
 
+@_same_type
 def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The smallest rotation [3,3] taking direction a [3] onto direction b [3]."""
     a = np.asarray(a, dtype=np.float64) / np.linalg.norm(a)
@@ -158,6 +214,7 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return axis_angle_to_matrix(axis / sine * np.arctan2(sine, cosine))
 
 
+@_same_type
 def slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Spherical linear interpolation of unit quaternions q0, q1 [N,4] (any one order) at
     fractions s [N] in [0, 1]; takes the short way (q and -q are the same rotation)."""
@@ -177,6 +234,7 @@ def slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
+@_same_type
 def color_at_depth_pixels(color: np.ndarray, depth: np.ndarray, depth_intrinsics: np.ndarray,
                           color_intrinsics: np.ndarray, color_from_depth: np.ndarray
                           ) -> tuple[np.ndarray, np.ndarray]:

@@ -237,9 +237,10 @@ class Segmenter:
         self._check_outputs(out.class_logits)
         decoded = decode_image(out, model_hw, topk=self.config.topk, ignore_classes=self.ignore_classes,
                                device="cpu")
-        classes, scores = decoded.classes, decoded.scores
+        order = torch.argsort(-decoded.scores, stable=True)  # ids in score order, as in 3D
+        classes, scores = decoded.classes[order], decoded.scores[order]
         semantic = self._label_ids(decoded.semantic.argmax(0)).reshape(model_hw)
-        masks = decoded.masks.reshape(-1, *model_hw)
+        masks = decoded.masks.reshape(-1, *model_hw)[order]
         if model_hw != (height, width):  # back to the input size, a few masks at a time
             full = torch.empty(masks.shape[0], height, width, dtype=torch.bool)
             for k in range(0, masks.shape[0], 4):
@@ -334,7 +335,8 @@ class Segmenter:
         return SceneInstances(points=targets.points, masks=masks[keep], label_ids=self._label_ids(classes[keep]),
                               scores=scores[keep], semantic=self._label_ids(semantic_scores.argmax(0)),
                               classes=self.classes, colors=targets.colors, pixel_points=pixel_points,
-                              frame_ids=scene.frame_ids or list(range(num_views)), scene_id=scene.scene_id)
+                              frame_ids=scene.frame_ids or list(range(num_views)),
+                              frame_names=scene.frame_names, scene_id=scene.scene_id)
 
 
 # ---------------------------------------------------------------------- checkpoints

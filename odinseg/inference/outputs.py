@@ -241,7 +241,7 @@ def write_scene_outputs(result: SceneInstances, rgb, out_dir: str | Path, *, min
         views = np.arange(result.num_views)
         if max_overlays is not None and views.size > max_overlays:
             views = np.unique(np.linspace(0, views.size - 1, max_overlays).round().astype(int))
-        frame_ids = result.frame_ids or list(range(result.num_views))
+        frame_ids = result.frame_names or result.frame_ids or list(range(result.num_views))
         captions = [f"{name} {score:.2f}"
                     for name, score in zip(result.label_names(), _numpy(result.scores))]
         for v in views:

@@ -37,7 +37,8 @@ class SceneInstances:
     scores [K] float32 (descending), semantic [M] int64 (label id per point), colors [M,3]
     uint8 or None, pixel_points [V,H,W] int32 (the target point each pixel of view v sees,
     -1 where it sees none: the per-frame 2D masks are ``masks[:, pixel_points[v]]``),
-    frame_ids [V] (dataset frame numbers), instance_ids [K] int64 or None (persistent ids of a
+    frame_ids [V] (dataset frame numbers), frame_names [V] or None (the capture's frame names,
+    e.g. ``00042``: the overlays' file names), instance_ids [K] int64 or None (persistent ids of a
     streaming map; None = ``k + 1``, see :meth:`ids`).
     """
 
@@ -50,6 +51,7 @@ class SceneInstances:
     colors: torch.Tensor | None = None
     pixel_points: torch.Tensor | None = None
     frame_ids: list[int] | None = None
+    frame_names: list[str] | None = None
     scene_id: str = ""
     instance_ids: torch.Tensor | None = None
     _point_instance: dict[float, torch.Tensor] = field(default_factory=dict, init=False, repr=False,
@@ -77,6 +79,14 @@ class SceneInstances:
         if key not in self._point_instance:
             self._point_instance[key] = _first_covering(self.masks, self.scores, key)
         return self._point_instance[key]
+
+    def assigned_counts(self, min_score: float = 0.0) -> torch.Tensor:
+        """[K] int64: the points given to each instance when every point goes to its
+        highest-scoring covering instance (score >= min_score) -- the count instances.ply, the
+        viewer and the terminal show; ``masks.sum(1)`` (predictions.json's ``num_points``)
+        counts the whole, possibly overlapping, mask."""
+        owner = self.point_instance(min_score)
+        return torch.bincount(owner[owner >= 0], minlength=self.num_instances)[: self.num_instances]
 
     def ids(self) -> torch.Tensor:
         """[K] int64: each instance's id in written files (``instance_ids``, else k + 1)."""

@@ -51,6 +51,8 @@ def viewer_data(result: SceneInstances, *, min_score: float = 0.0,
     point_instance = _numpy(result.point_instance(min_score))
     semantic = _numpy(result.semantic).astype(np.int64)
     colors = None if result.colors is None else _numpy(result.colors).astype(np.uint8)
+    # the legend's counts: every point (not only those drawn), each to its best instance
+    counts = _numpy(result.assigned_counts(min_score))
     if xyz.shape[0] > max_points:
         keep = np.sort(np.random.default_rng(0).choice(xyz.shape[0], max_points, replace=False))
         xyz, point_instance, semantic = xyz[keep], point_instance[keep], semantic[keep]
@@ -60,7 +62,6 @@ def viewer_data(result: SceneInstances, *, min_score: float = 0.0,
     quantised = np.round((xyz - low) / span * QUANT_LEVELS).astype("<u2")
 
     palette = instance_colors(result.num_instances)
-    counts = np.bincount(point_instance + 1, minlength=result.num_instances + 1)[1:]
     names = result.label_names()
     scores = _numpy(result.scores)
     label_ids = _numpy(result.label_ids)

@@ -115,6 +115,50 @@ def read_scene(path: str | Path, *, format: str | None = None, intrinsics=None,
     return scene
 
 
+def read_color_frames(path: str | Path, *, frame_stride: int = 1, max_frames: int | None = None,
+                      **options) -> list[tuple[str, object]]:
+    """2D mode: ``(frame name, [H,W,3] uint8 RGB)`` for the colour frames of a capture, needing
+    only colour where the layout allows it: a folder with ``color/`` (a plain folder, with or
+    without intrinsics.txt, depth/ and pose/) reads ``color/<name>.jpg|png`` alone; a TUM folder
+    reads ``rgb.txt`` alone (no depth.txt or groundtruth.txt needed). Names are the files' stems
+    (zeros kept). Any other capture is read whole with :func:`read_scene` (``options``)."""
+    from odinseg.data.formats.common import COLOR_SUFFIXES, natural_key, read_color
+
+    path = Path(path)
+    if int(frame_stride) != frame_stride or frame_stride < 1 or (max_frames is not None and max_frames < 1):
+        raise InputError("--stride / --frames: expected integers >= 1")
+    files: list[Path] | None = None
+    if path.is_dir() and (path / "rgb.txt").is_file():  # TUM: colour list only
+        from odinseg.data.formats.tum import read_list
+
+        rows = read_list(path / "rgb.txt", 2)
+        if not rows:
+            raise InputError(f"{path / 'rgb.txt'}: lists no frames")
+        files = [path / row[1] for row in sorted(rows, key=lambda row: float(row[0]))]
+    elif path.is_dir() and (path / "color").is_dir() and not (path / "color").is_symlink() \
+            and detect_format_or_none(path) in (None, "plain"):
+        files = sorted((p for p in (path / "color").iterdir() if p.suffix.lower() in COLOR_SUFFIXES),
+                       key=lambda p: natural_key(p.stem))
+        if not files:
+            raise InputError(f"{path / 'color'}: no colour frames (expected color/<name>.jpg or .png)")
+    if files is not None:
+        files = files[::frame_stride][:max_frames]
+        for file in files:
+            if not file.is_file():
+                raise InputError(f"{file}: colour frame not found")
+        return [(file.stem, read_color(file)) for file in files]
+    scene = read_scene(path, load_mesh=False, frame_stride=frame_stride, max_frames=max_frames, **options)
+    names = scene.frame_names or [str(i) for i in (scene.frame_ids or range(scene.num_views))]
+    return [(name, scene.rgb[v].permute(1, 2, 0).numpy()) for v, name in enumerate(names)]
+
+
+def detect_format_or_none(path: Path) -> str | None:
+    try:
+        return detect_format(path)
+    except InputError:
+        return None
+
+
 def read_image(path: str | Path):
     """An image file -> [H,W,3] uint8 RGB (2D mode), upright as its EXIF orientation says."""
     from odinseg.data.formats.common import read_color
@@ -122,5 +166,6 @@ def read_image(path: str | Path):
     return read_color(Path(path), upright=True)
 
 
-__all__ = ["FORMATS", "Format", "ReadOptions", "detect_format", "formats", "read_image", "read_scene",
+__all__ = ["FORMATS", "Format", "ReadOptions", "detect_format", "formats", "read_color_frames", "read_image",
+           "read_scene",
            "register"]

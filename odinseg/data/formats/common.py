@@ -205,6 +205,8 @@ def stack_views(views: list[dict], *, source: str | Path, scene_id: str, options
         intrinsics=torch.from_numpy(intrinsics.astype(np.float32)),
         cam_to_world=torch.from_numpy(np.stack([view["pose"] for view in finite]).astype(np.float32)),
         frame_ids=[int(view["frame_id"]) for view in finite],
+        frame_names=([str(view["frame_name"]) for view in finite]
+                     if all("frame_name" in view for view in finite) else None),
         scene_id=scene_id,
         **scene_fields,
     )

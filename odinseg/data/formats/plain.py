@@ -6,8 +6,9 @@
       color/<name>.jpg|png  colour frames (one size; resized to the depth size when the colour
                             shows the depth camera's view, i.e. the same aspect ratio)
       depth/<name>.png      16-bit depth, ``depth_scale`` units per metre (default 1000 = mm),
-                            0 = no reading; or depth/<name>.npy / .tiff, float32 metres
-                            (or ``depth_scale`` units when given)
+                            0 = no reading; also 16-bit .pgm, .tif/.tiff, or .ppm/.pnm with
+                            three equal channels (same units); or depth/<name>.npy / float
+                            .tiff, float32 metres (or ``depth_scale`` units when given)
       pose/<name>.txt       4x4 camera-to-world of the depth camera (x right, y down, z forward)
       color_intrinsics.txt  optional: K of the colour images when colour comes from another
                             camera than depth (RealSense, Kinect without registration)
@@ -42,7 +43,7 @@ from odinseg.data.scene import Scene
 from odinseg.errors import InputError
 from odinseg.geometry.cameras import color_at_depth_pixels
 
-DEPTH_SUFFIXES = (".png", ".npy", ".tif", ".tiff", ".exr")  # .exr is refused with its fix
+DEPTH_SUFFIXES = (".png", ".pgm", ".ppm", ".pnm", ".npy", ".tif", ".tiff", ".exr")  # .exr: refused with its fix
 
 
 def detect(path: Path) -> bool:
@@ -69,7 +70,7 @@ def _check_pairs(folder: Path, colors: dict, depths: dict, poses: dict) -> None:
         raise InputError(f"{folder / 'color'}: no colour frames (expected color/<name>.jpg or .png)")
     for name in sorted(colors, key=natural_key):
         if name not in depths:
-            raise InputError(f"{colors[name]}: no depth/{name}.png, .npy or .tiff (3D mode needs "
+            raise InputError(f"{colors[name]}: no depth/{name}.png, .pgm, .ppm, .tiff or .npy (3D mode needs "
                              "depth for every colour frame; for single images use --mode 2d)")
         if name not in poses:
             raise InputError(f"{colors[name]}: no pose/{name}.txt (4x4 camera-to-world)")
@@ -114,7 +115,8 @@ def read(path: Path, options: ReadOptions) -> Scene:
     views = []
     first_color = first_depth = None
     for i, name in enumerate(names):
-        view = {"pose": pose_of[name], "frame_id": int(name) if numeric else i, "name": str(colors[name])}
+        view = {"pose": pose_of[name], "frame_id": int(name) if numeric else i, "name": str(colors[name]),
+                "frame_name": name}
         views.append(view)
         if name not in wanted:
             continue
