@@ -39,7 +39,9 @@ def _as_tensor(name: str, value: Any, kind: str) -> torch.Tensor:
     """Convert ``value`` to a tensor of the field's dtype, or raise naming the field.
 
     kind: "uint8" (must already be uint8), "float" (any floating dtype -> float32),
-    "int" (any integer dtype -> int64).
+    "coord" (float64 stays float64, so that coordinates far from the origin keep their
+    precision until :class:`odinseg.inference.Segmenter` re-centres them; other floats ->
+    float32), "int" (any integer dtype -> int64).
     """
     if isinstance(value, np.ndarray):
         value = torch.from_numpy(np.ascontiguousarray(value))
@@ -50,11 +52,11 @@ def _as_tensor(name: str, value: Any, kind: str) -> torch.Tensor:
         if dtype != torch.uint8:
             raise InputError(f"{name}: expected dtype uint8 (values 0-255), got {dtype}")
         return value
-    if kind == "float":
+    if kind in ("float", "coord"):
         if not dtype.is_floating_point:
             hint = " (millimetre depth? divide by 1000 to get metres)" if name == "depth" else ""
             raise InputError(f"{name}: expected a floating dtype, got {dtype}{hint}")
-        return value.to(torch.float32)
+        return value if kind == "coord" and dtype == torch.float64 else value.to(torch.float32)
     if dtype.is_floating_point or dtype.is_complex or dtype == torch.bool:
         raise InputError(f"{name}: expected an integer dtype, got {dtype}")
     return value.to(torch.int64)
@@ -138,9 +140,10 @@ class Scene:
 
     Views: ``rgb [V,3,H,W] uint8``, ``depth [V,H,W] float32`` metres (0 = no reading),
     ``intrinsics [V,3,3] float32`` pinhole K at this H, W (pixel centres at integer
-    coordinates), ``cam_to_world [V,4,4] float32`` rigid; optional ``semantic [V,H,W] int64``
+    coordinates), ``cam_to_world [V,4,4] float32`` rigid (float64 kept as given: far from the
+    origin, float32 world coordinates lose precision, 1 mm at 10 km); optional ``semantic [V,H,W] int64``
     (NYU40 ids, 0 = void) and ``instance [V,H,W] int64`` (objectId + 1, 0 = none).
-    Target points (mesh vertices): ``points [M,3] float32``; with them optionally
+    Target points (mesh vertices): ``points [M,3] float32`` (float64 kept, as poses); with them optionally
     ``colors [M,3] uint8``, ``normals [M,3] float32``, ``segments [M] int64``,
     ``semantic_points [M] int64``, ``instance_points [M] int64``.
     ``frame_ids[v]`` is the dataset frame number of view v; ``frame_names[v]`` (optional) its
@@ -176,7 +179,7 @@ class Scene:
         view_specs = {
             "depth": ("float", (num_views, height, width), f"[V,H,W] = [{num_views},{height},{width}] (as rgb)"),
             "intrinsics": ("float", (num_views, 3, 3), f"[V,3,3] = [{num_views},3,3]"),
-            "cam_to_world": ("float", (num_views, 4, 4), f"[V,4,4] = [{num_views},4,4]"),
+            "cam_to_world": ("coord", (num_views, 4, 4), f"[V,4,4] = [{num_views},4,4]"),
             "semantic": ("int", (num_views, height, width), f"[V,H,W] = [{num_views},{height},{width}] (as rgb)"),
             "instance": ("int", (num_views, height, width), f"[V,H,W] = [{num_views},{height},{width}] (as rgb)"),
         }
@@ -221,7 +224,7 @@ class Scene:
             if extra:
                 raise InputError(f"{extra[0]}: given without points; expected points [M,3] as well")
             return
-        points = _as_tensor("points", self.points, "float")
+        points = _as_tensor("points", self.points, "coord")
         if points.dim() != 2 or points.shape[1] != 3 or points.shape[0] == 0:
             raise InputError(f"points: expected shape [M,3] with M >= 1, got {list(points.shape)}")
         if not torch.isfinite(points).all():

@@ -274,6 +274,34 @@ class Segmenter:
                                                 fields.get("colors", scene.colors))
         return dataclasses.replace(scene, **fields) if fields else scene
 
+    def recentre(self, scene: Scene) -> tuple[Scene, torch.Tensor]:
+        """(the scene in a local frame, its origin [3] float64 in world coordinates).
+
+        The origin is the minimum corner of the camera centres (and target points) rounded
+        down to the 16 cm lattice (``FRAME_GRID``; every voxel size divides it), subtracted
+        in float64 before the coordinates become float32. Every 3D step after it (sensor
+        cloud, superpoints, the model) works in that frame, so a translation of the input by
+        a multiple of 16 cm gives the same instances however far from the world origin
+        (docs/design.md, "Internal frame"). Models in the official token mode encode world xyz
+        and keep the world frame (origin 0)."""
+        from odinseg.model.fusion import FRAME_GRID
+
+        c2w = scene.cam_to_world.to(torch.float64)
+        if getattr(self.model.config, "token_mode", None) == "official":
+            origin = torch.zeros(3, dtype=torch.float64, device=c2w.device)
+        else:
+            corners = [c2w[:, :3, 3].min(0).values]
+            if scene.points is not None:
+                corners.append(scene.points.to(torch.float64).min(0).values)
+            low = torch.stack(corners).min(0).values
+            origin = torch.floor(low / FRAME_GRID) * FRAME_GRID
+        local = c2w.clone()
+        local[:, :3, 3] -= origin
+        changes = {"cam_to_world": local.to(torch.float32)}
+        if scene.points is not None:
+            changes["points"] = (scene.points.to(torch.float64) - origin).to(torch.float32)
+        return dataclasses.replace(scene, **changes), origin.cpu()
+
     def _model_views(self, scene: Scene) -> Scene:
         """The views resized for the model (short_edge), target points unchanged."""
         hw = _resized_hw(scene.height, scene.width, self.config.short_edge)
@@ -310,6 +338,7 @@ class Segmenter:
 
         if not isinstance(scene, Scene):
             raise InputError(f"scene: expected an odinseg.data.Scene, got {type(scene).__name__}")
+        scene, origin = self.recentre(scene)
         targets = self.prepare_targets(scene)
         model_scene = self._model_views(targets)
         num_views = scene.num_views
@@ -332,7 +361,8 @@ class Segmenter:
         keep = scores >= self.config.score_threshold
         pixel_points = pixel_to_point(scene.depth, scene.intrinsics, scene.cam_to_world, targets.points,
                                       max_distance=self.config.pixel_match_distance)
-        return SceneInstances(points=targets.points, masks=masks[keep], label_ids=self._label_ids(classes[keep]),
+        world_points = (targets.points.to(torch.float64) + origin).to(torch.float32)
+        return SceneInstances(points=world_points, masks=masks[keep], label_ids=self._label_ids(classes[keep]),
                               scores=scores[keep], semantic=self._label_ids(semantic_scores.argmax(0)),
                               classes=self.classes, colors=targets.colors, pixel_points=pixel_points,
                               frame_ids=scene.frame_ids or list(range(num_views)),
