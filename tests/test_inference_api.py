@@ -76,10 +76,17 @@ def test_load_model_upcasts_fp16_and_is_lazy_at_top_level(checkpoint, segmenter)
 
 def test_segment_scene_is_the_model_plus_postprocessing(segmenter, scene4, result_last3):
     scene, result = scene4[1:4], result_last3
-    # reference: the same targets through the model and the contract's post-processing
-    targets = segmenter.prepare_targets(scene)
-    points, _, _ = sensor_cloud(scene.depth, scene.intrinsics, scene.cam_to_world, scene.rgb)
+    # reference: the scene re-centred on its 16 cm-lattice origin (float64), the same targets
+    # through the model and the contract's post-processing
+    local, origin = segmenter.recentre(scene)
+    steps = origin / 0.16
+    assert torch.allclose(steps, steps.round(), atol=1e-9)
+    torch.testing.assert_close(local.cam_to_world[:, :3, 3].double() + origin,
+                               scene.cam_to_world[:, :3, 3].double(), rtol=0, atol=1e-6)
+    targets = segmenter.prepare_targets(local)
+    points, _, _ = sensor_cloud(local.depth, local.intrinsics, local.cam_to_world, local.rgb)
     torch.testing.assert_close(targets.points, points)
+    torch.testing.assert_close(result.points, (points.double() + origin).float())
     with torch.inference_mode():
         out = segmenter.model(SceneBatch.from_scenes([targets]))
     class_logits, token_logits = out.class_logits[-1, 0], out.mask_logits[0][-1]
@@ -176,8 +183,10 @@ def test_segment_image_matches_the_model_and_resizes_back(segmenter):
                                              mode="bilinear", align_corners=False)[0, :, :50, :70]
     masks, classes, scores = instances_from_logits(out.class_logits[-1, 0], logits.flatten(1),
                                                    ignore_classes=segmenter.ignore_classes)
-    assert torch.equal(result.masks, masks.reshape(-1, 50, 70))
-    torch.testing.assert_close(result.scores, scores)
+    order = torch.argsort(-scores, stable=True)  # ids in score order (issue 26 item 6), as in 3D
+    assert torch.equal(result.masks, masks.reshape(-1, 50, 70)[order])
+    torch.testing.assert_close(result.scores, scores[order])
+    assert torch.equal(result.label_ids, torch.tensor(segmenter.classes.ids)[classes[order]])
     small = with_options(segmenter, short_edge=32).segment_image(rgb)
     assert small.masks.shape[1:] == (50, 70) and small.semantic.shape == (50, 70)
     # reference: segment the downscaled image natively, then upsample its masks

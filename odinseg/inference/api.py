@@ -338,6 +338,7 @@ class Segmenter:
 
         if not isinstance(scene, Scene):
             raise InputError(f"scene: expected an odinseg.data.Scene, got {type(scene).__name__}")
+        scene_points = scene.points
         scene, origin = self.recentre(scene)
         targets = self.prepare_targets(scene)
         model_scene = self._model_views(targets)
@@ -361,7 +362,10 @@ class Segmenter:
         keep = scores >= self.config.score_threshold
         pixel_points = pixel_to_point(scene.depth, scene.intrinsics, scene.cam_to_world, targets.points,
                                       max_distance=self.config.pixel_match_distance)
-        world_points = (targets.points.to(torch.float64) + origin).to(torch.float32)
+        if scene_points is not None:  # the caller's own target points, exactly as given
+            world_points = scene_points.to(torch.float32)
+        else:
+            world_points = (targets.points.to(torch.float64) + origin).to(torch.float32)
         return SceneInstances(points=world_points, masks=masks[keep], label_ids=self._label_ids(classes[keep]),
                               scores=scores[keep], semantic=self._label_ids(semantic_scores.argmax(0)),
                               classes=self.classes, colors=targets.colors, pixel_points=pixel_points,
