@@ -440,3 +440,32 @@ def test_registry_and_unknown_inputs(tmp_path):
         read_scene(image)
     with pytest.raises(InputError, match=r"format: expected one of"):
         read_scene(tmp_path, format="blender")
+
+
+def test_rosbag_camera_info_from_either_camera_and_intrinsics_fallback(tmp_path, room):
+    """Issue 26 item 9: a bag with only the depth camera's camera_info reads (aligned depth shares
+    colour's K); with neither, --intrinsics stands in, else the refusal names both options."""
+    pytest.importorskip("rosbags")
+    only_depth = {**cw.REALSENSE, "color_info": "/elsewhere/camera_info"}
+    path = cw.ros_capture(room, tmp_path / "depth_info.bag", ros=1, topics=only_depth)
+    scene = read_scene(path)
+    cw.assert_matches_room(scene, room)
+    # the colour camera_info named explicitly is used (here: the renamed topic, same K)
+    cw.assert_matches_room(read_scene(path, color_info_topic="/elsewhere/camera_info"), room)
+    neither = {**only_depth, "depth_info": "/elsewhere/depth_info"}
+    bare = cw.ros_capture(room, tmp_path / "bare.bag", ros=1, topics=neither)
+    with pytest.raises(InputError) as error:
+        read_scene(bare)
+    message = str(error.value)
+    assert message.startswith(f"{bare}: no topic /camera/color/camera_info (color_info_topic) and no "
+                              "/camera/aligned_depth_to_color/camera_info (depth_info_topic)")
+    assert "color_info_topic=" in message and "--intrinsics" in message and "\n" not in message
+    K = room.K
+    cw.assert_matches_room(read_scene(bare, intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2])), room)
+    # --intrinsics also replaces a camera_info that is present (the README's "supplies or replaces")
+    wrong = read_scene(path, intrinsics=(K[0, 0] * 2, K[1, 1] * 2, K[0, 2], K[1, 2]))
+    assert torch_allclose(wrong.intrinsics[0, 0, 0], 2 * K[0, 0])
+
+
+def torch_allclose(value, expected) -> bool:
+    return abs(float(value) - float(expected)) < 1e-4

@@ -225,3 +225,26 @@ def test_camera_functions_return_the_type_they_were_given():
         cameras.quaternion_to_matrix(torch.zeros(3), source="poses.txt")
     with pytest.raises(InputError, match="requires grad"):
         cameras.quaternion_to_matrix(torch.tensor(q, requires_grad=True))
+
+
+# ------------------------------------------------------------------ 10: the half-pixel rescale
+
+
+def test_rescaled_intrinsics_follow_pixel_centres_and_are_documented():
+    from odinseg.data.scene import resize_intrinsics
+
+    K = np.array([[1450.0, 0, 959.5], [0, 1440.0, 719.5], [0, 0, 1]])  # 1920x1440, ScanNet++ iPhone
+    small = resize_intrinsics(K, (1440, 1920), (192, 256))
+    s = 256 / 1920
+    assert small[0, 0] == pytest.approx(1450 * s) and small[1, 1] == pytest.approx(1440 * s)
+    assert small[0, 2] == pytest.approx((959.5 + 0.5) * s - 0.5)  # the centre stays the centre
+    assert small[0, 2] == pytest.approx(127.5) and small[1, 2] == pytest.approx(95.5)
+    # a point projected with K at colour pixel u lands at (u + 0.5) s - 0.5 with the rescaled K
+    point = np.array([0.3, -0.2, 2.0])
+    u, v = (K @ point)[:2] / point[2]
+    u2, v2 = (small @ point)[:2] / point[2]
+    assert (u2, v2) == pytest.approx(((u + 0.5) * s - 0.5, (v + 0.5) * s - 0.5))
+    root = Path(__file__).resolve().parents[1]
+    assert "c' = (c + 0.5) s - 0.5" in (root / "docs" / "formats.md").read_text()
+    for module in ("scannetpp.py", "record3d.py"):
+        assert "c' = (c + 0.5) s - 0.5" in (root / "odinseg" / "data" / "formats" / module).read_text()

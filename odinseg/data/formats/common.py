@@ -139,7 +139,9 @@ def depth_intrinsics(K_color: np.ndarray, color_hw: Sequence[int], depth_hw: Seq
     """K of a depth image that shows the colour camera's view at another resolution.
 
     Same size: K_color. Same aspect ratio: K_color resized (the depth map covers the same
-    field of view, as ARKit/Record3D/Polycam LiDAR maps do). Another aspect ratio: the depth
+    field of view, as ARKit/Record3D/Polycam LiDAR maps do) with the half-pixel rule
+    f' = f s, c' = (c + 0.5) s - 0.5 (:func:`odinseg.data.scene.resize_intrinsics`; pixel
+    centres at integers), not the c' = c s that ScanNet++'s and Record3D's tools use. Another aspect ratio: the depth
     camera is a different camera, and without its intrinsics (``option`` names where they
     go) its pixels cannot be placed, so raise.
     """

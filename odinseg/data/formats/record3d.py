@@ -15,6 +15,11 @@ The LiDAR map shows the colour camera's view at a lower resolution, so K is resc
 (colour is downsampled to the depth size, as for every format). Depth whose confidence is
 below ``min_confidence`` (default 2, only "high", as USA-Net's Record3D loader keeps) is
 dropped. Needs the ``lzfse`` package (``pip install odinseg[record3d]``).
+
+K is rescaled with pixel centres at integer coordinates (:func:`odinseg.data.scene.resize_intrinsics`):
+f' = f s and c' = (c + 0.5) s - 0.5 for a scale s = depth size / colour size per axis, exact for
+the pixel grid (``cv2.resize`` maps pixel centres this way). The toolkit itself multiplies
+(c' = c s); the two differ by 0.5 (1 - s) px, e.g. 0.43 px at s = 256/1920 (ScanNet++); Record3D's own viewers multiply too.
 """
 
 from __future__ import annotations

@@ -9,7 +9,11 @@ Color_0|Depth_0/image/data`` and ``info/camera_info``):
 
 - color_topic: ``sensor_msgs/Image`` (rgb8, bgr8, rgba8, bgra8, mono8) or
   ``sensor_msgs/CompressedImage``; color_info_topic: its ``sensor_msgs/CameraInfo`` (row-major
-  ``K``; ``plumb_bob`` distortion ``D = k1 k2 t1 t2 k3`` is undone),
+  ``K``; ``plumb_bob`` distortion ``D = k1 k2 t1 t2 k3`` is undone). Default: the image
+  topic's ``.../camera_info`` beside it. The colour K comes from ``--intrinsics`` when given
+  (no distortion), else that topic, else -- a bag with only the depth camera's camera_info --
+  the depth_info_topic (aligned depth shares colour's K); with none of them the bag is
+  refused, naming both options,
 - depth_topic: ``sensor_msgs/Image`` 16UC1 / mono16 (``depth_scale`` per metre, 1000 for
   RealSense's default millimetre units; an SDK recording's ``.../option/Depth Units/value``
   topic, metres per unit, sets it when ``depth_scale`` is not given) or 32FC1 metres;
@@ -23,7 +27,10 @@ Color_0|Depth_0/image/data`` and ``info/camera_info``):
   depth topic is not registered to colour (its CameraInfo differs); colour is then sampled
   at the depth pixels (:func:`odinseg.geometry.cameras.color_at_depth_pixels`).
 
-Messages are synchronised by header stamp: depth to colour as TUM's ``associate.py`` (within
+Defaults: color_topic / depth_topic are the first present of ``COLOR_SUFFIXES`` /
+``DEPTH_SUFFIXES`` (topic-name endings), pose_topic the bag's only pose-typed topic,
+pose_frame ``"optical"``, max_sync_ms 20. Messages are synchronised by header stamp (not the
+bag's receive time): depth to colour as TUM's ``associate.py`` (within
 ``max_sync_ms``, 20 ms), poses interpolated to the colour stamps (slerp, rows at most 0.1 s
 apart), quaternions xyzw (ROS order).
 """
@@ -215,7 +222,7 @@ def _read(reader, path, options, color_topic, depth_topic, color_info_topic, dep
                              f"({', '.join(candidates) or 'PoseStamped / TransformStamped / Odometry'}); "
                              "name the colour camera's with pose_topic")
         pose_topic = candidates[0]
-    for topic, option in ((color_info_topic, "color_info_topic"), (pose_topic, "pose_topic")):
+    for topic, option in ((pose_topic, "pose_topic"),):
         if topic not in connections:
             raise InputError(f"{path}: no topic {topic} ({option})")
     if connections[pose_topic].msgtype not in POSE_TYPES:
@@ -223,14 +230,31 @@ def _read(reader, path, options, color_topic, depth_topic, color_info_topic, dep
                          f"(expected {', '.join(POSE_TYPES)})")
     depth_scale = options.scale(_sdk_depth_units(reader, connections, path) or DEFAULT_DEPTH_SCALE)
 
-    K_color, color_hw, distortion, model = _camera_info(reader, connections[color_info_topic], path)
+    # colour K: --intrinsics, else the colour camera_info, else the depth camera_info (a bag
+    # that records only the aligned depth's camera_info: aligned depth shares colour's K)
+    have_color_info, have_depth_info = color_info_topic in connections, depth_info_topic in connections
+    depth_info = _camera_info(reader, connections[depth_info_topic], path) if have_depth_info else None
+    model = "plumb_bob"
     if options.intrinsics is not None:
-        K_color, distortion = options.intrinsics_matrix(), np.zeros(0)
-    registered = depth_info_topic not in connections
+        K_color, color_hw, distortion = options.intrinsics_matrix(), None, np.zeros(0)
+    elif have_color_info:
+        K_color, color_hw, distortion, model = _camera_info(reader, connections[color_info_topic], path)
+    elif depth_info is not None and depth_to_color is None:
+        K_color, color_hw, distortion, model = depth_info
+        color_info_topic = depth_info_topic
+    else:
+        raise InputError(f"{path}: no topic {color_info_topic} (color_info_topic)"
+                         + ("" if have_depth_info else f" and no {depth_info_topic} (depth_info_topic)")
+                         + "; name the colour camera_info topic with --reader-option color_info_topic=..., "
+                         "or give the colour camera's intrinsics with --intrinsics fx,fy,cx,cy")
+    # --intrinsics is the K of the depth-registered colour images (ReadOptions): it stands for
+    # both cameras unless depth_to_color says depth is another camera
+    registered = depth_info is None or color_info_topic == depth_info_topic or \
+        (options.intrinsics is not None and depth_to_color is None)
     K_depth = K_color
     if not registered:
-        K_depth, depth_hw, _, _ = _camera_info(reader, connections[depth_info_topic], path)
-        registered = depth_hw == color_hw and np.allclose(K_depth, K_color, atol=1e-6)
+        K_depth, depth_hw = depth_info[0], depth_info[1]
+        registered = (color_hw is None or depth_hw == color_hw) and np.allclose(K_depth, K_color, atol=1e-6)
     color_from_depth = None
     if not registered:
         if depth_to_color is None:

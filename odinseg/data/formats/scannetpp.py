@@ -6,6 +6,11 @@ extracts ``rgb.mkv`` to ``rgb/frame_%06d.jpg`` and ``depth.bin`` to ``depth/fram
 ``pose_intrinsic_imu.json``: per frame id, ``aligned_pose`` (4x4 camera-to-world in the laser
 scan's frame, OpenCV pinhole axes as the script unprojects) and ``intrinsic`` (3x3 of the RGB
 frames, 1920x1440), rescaled to the depth size. INPUT is the scene folder or its ``iphone/``.
+
+K is rescaled with pixel centres at integer coordinates (:func:`odinseg.data.scene.resize_intrinsics`):
+f' = f s and c' = (c + 0.5) s - 0.5 for a scale s = depth size / colour size per axis, exact for
+the pixel grid (``cv2.resize`` maps pixel centres this way). The toolkit itself multiplies
+(c' = c s); the two differ by 0.5 (1 - s) px, e.g. 0.43 px at s = 256/1920 (ScanNet++).
 """
 
 from __future__ import annotations
