@@ -183,11 +183,26 @@ class Segmenter:
                 classes = custom_classes(class_names)
         self.classes = classes
         self.config = config or SegmenterConfig()
+        # where each setting came from (load_model fills it: "inference.yaml of <folder>", "option")
+        self.config_sources: dict[str, str] = {}
         if self.config.views_per_pass < 0:
             raise InputError(f"views_per_pass: expected >= 0 (0 = all views in one pass), "
                              f"got {self.config.views_per_pass}")
         # wall/floor (any class not evaluated as instances) never become instances
         self.ignore_classes = classes.stuff_classes
+
+    def model_size(self, height: int, width: int) -> tuple[int, int]:
+        """(height, width) of a height x width view as the model sees it (``short_edge``)."""
+        return _resized_hw(height, width, self.config.short_edge)
+
+    def describe_model_size(self, height: int, width: int) -> str:
+        """One line: the views' size as the model sees them and where that size came from."""
+        h, w = self.model_size(height, width)
+        short_edge = self.config.short_edge
+        source = self.config_sources.get("short_edge", "the default")
+        setting = "native size" if short_edge is None else f"short_edge {short_edge}"
+        size = f"{w}x{h}" + ("" if (h, w) == (height, width) else f" (from {width}x{height})")
+        return f"model input: views at {size}, {setting} from {source}"
 
     # ------------------------------------------------------------------ shared
 
@@ -222,9 +237,10 @@ class Segmenter:
         self._check_outputs(out.class_logits)
         decoded = decode_image(out, model_hw, topk=self.config.topk, ignore_classes=self.ignore_classes,
                                device="cpu")
-        classes, scores = decoded.classes, decoded.scores
+        order = torch.argsort(-decoded.scores, stable=True)  # ids in score order, as in 3D
+        classes, scores = decoded.classes[order], decoded.scores[order]
         semantic = self._label_ids(decoded.semantic.argmax(0)).reshape(model_hw)
-        masks = decoded.masks.reshape(-1, *model_hw)
+        masks = decoded.masks.reshape(-1, *model_hw)[order]
         if model_hw != (height, width):  # back to the input size, a few masks at a time
             full = torch.empty(masks.shape[0], height, width, dtype=torch.bool)
             for k in range(0, masks.shape[0], 4):
@@ -257,6 +273,34 @@ class Segmenter:
             fields["segments"] = segment_points(points, fields.get("normals", scene.normals),
                                                 fields.get("colors", scene.colors))
         return dataclasses.replace(scene, **fields) if fields else scene
+
+    def recentre(self, scene: Scene) -> tuple[Scene, torch.Tensor]:
+        """(the scene in a local frame, its origin [3] float64 in world coordinates).
+
+        The origin is the minimum corner of the camera centres (and target points) rounded
+        down to the 16 cm lattice (``FRAME_GRID``; every voxel size divides it), subtracted
+        in float64 before the coordinates become float32. Every 3D step after it (sensor
+        cloud, superpoints, the model) works in that frame, so a translation of the input by
+        a multiple of 16 cm gives the same instances however far from the world origin
+        (docs/design.md, "Internal frame"). Models in the official token mode encode world xyz
+        and keep the world frame (origin 0)."""
+        from odinseg.model.fusion import FRAME_GRID
+
+        c2w = scene.cam_to_world.to(torch.float64)
+        if getattr(self.model.config, "token_mode", None) == "official":
+            origin = torch.zeros(3, dtype=torch.float64, device=c2w.device)
+        else:
+            corners = [c2w[:, :3, 3].min(0).values]
+            if scene.points is not None:
+                corners.append(scene.points.to(torch.float64).min(0).values)
+            low = torch.stack(corners).min(0).values
+            origin = torch.floor(low / FRAME_GRID) * FRAME_GRID
+        local = c2w.clone()
+        local[:, :3, 3] -= origin
+        changes = {"cam_to_world": local.to(torch.float32)}
+        if scene.points is not None:
+            changes["points"] = (scene.points.to(torch.float64) - origin).to(torch.float32)
+        return dataclasses.replace(scene, **changes), origin.cpu()
 
     def _model_views(self, scene: Scene) -> Scene:
         """The views resized for the model (short_edge), target points unchanged."""
@@ -294,6 +338,8 @@ class Segmenter:
 
         if not isinstance(scene, Scene):
             raise InputError(f"scene: expected an odinseg.data.Scene, got {type(scene).__name__}")
+        scene_points = scene.points
+        scene, origin = self.recentre(scene)
         targets = self.prepare_targets(scene)
         model_scene = self._model_views(targets)
         num_views = scene.num_views
@@ -316,10 +362,15 @@ class Segmenter:
         keep = scores >= self.config.score_threshold
         pixel_points = pixel_to_point(scene.depth, scene.intrinsics, scene.cam_to_world, targets.points,
                                       max_distance=self.config.pixel_match_distance)
-        return SceneInstances(points=targets.points, masks=masks[keep], label_ids=self._label_ids(classes[keep]),
+        if scene_points is not None:  # the caller's own target points, exactly as given
+            world_points = scene_points.to(torch.float32)
+        else:
+            world_points = (targets.points.to(torch.float64) + origin).to(torch.float32)
+        return SceneInstances(points=world_points, masks=masks[keep], label_ids=self._label_ids(classes[keep]),
                               scores=scores[keep], semantic=self._label_ids(semantic_scores.argmax(0)),
                               classes=self.classes, colors=targets.colors, pixel_points=pixel_points,
-                              frame_ids=scene.frame_ids or list(range(num_views)), scene_id=scene.scene_id)
+                              frame_ids=scene.frame_ids or list(range(num_views)),
+                              frame_names=scene.frame_names, scene_id=scene.scene_id)
 
 
 # ---------------------------------------------------------------------- checkpoints
@@ -331,20 +382,29 @@ def load_model(folder_or_preset: str | Path | None = None, *, device: str | torc
     config.yaml, classes.json), a preset name (``"odin_tiny"``..., random weights) or, with
     None, the shipped model. ``class_names``: the label set of an open-vocabulary model (see
     :class:`Segmenter`). ``options`` are :class:`SegmenterConfig` fields; they override
-    the folder's optional ``inference.yaml`` (the settings that suit that model)."""
+    the folder's optional ``inference.yaml`` (the settings that suit that model).
+    ``Segmenter.config_sources`` records where each setting came from (``"the options"`` for
+    ``options``; :meth:`Segmenter.describe_model_size` prints it)."""
+    import yaml
+
     from odinseg.config import config_from_dict, config_to_dict, load_config
 
     model, classes, folder = checkpoint.build_model(folder_or_preset)
-    config = SegmenterConfig()
+    config, sources = SegmenterConfig(), {}
     if folder is not None and (folder / checkpoint.INFERENCE_FILE).is_file():
         config = load_config(folder / checkpoint.INFERENCE_FILE, SegmenterConfig)
+        with open(folder / checkpoint.INFERENCE_FILE, encoding="utf-8") as f:
+            written = yaml.safe_load(f) or {}
+        sources = {name: f"the checkpoint's {folder / checkpoint.INFERENCE_FILE}" for name in written}
     unknown = sorted(set(options) - set(config_to_dict(config)))
     if unknown:
         raise InputError(f"{unknown[0]}: not a Segmenter option (expected one of "
                          f"{', '.join(config_to_dict(config))})")
     config = dataclasses.replace(config, **options) if options else config
     config_from_dict(SegmenterConfig, config_to_dict(config))  # type-checks the overrides
-    return Segmenter(model, classes, config=config, device=device, class_names=class_names)
+    segmenter = Segmenter(model, classes, config=config, device=device, class_names=class_names)
+    segmenter.config_sources = {**sources, **{name: "the options" for name in options}}
+    return segmenter
 
 
 def export_checkpoint(source: str | Path, destination: str | Path, *, half: bool = True,
