@@ -61,8 +61,8 @@ def make_scene(frame_ids=(0, 20, 40), with_labels: bool = True) -> Scene:
         rgb=torch.from_numpy(rng.integers(0, 256, (len(frame_ids), 3, H, W), dtype=np.uint8)),
         depth=torch.from_numpy(depth),
         intrinsics=torch.from_numpy(np.tile(K, (len(frame_ids), 1, 1))),
-        cam_to_world=torch.from_numpy(poses),
-        points=torch.from_numpy(rng.uniform(-2, 2, (M, 3))),
+        cam_to_world=torch.from_numpy(poses).float(),  # what a reader returns: float32
+        points=torch.from_numpy(rng.uniform(-2, 2, (M, 3))).float(),  # a PLY mesh holds float32
         colors=torch.from_numpy(rng.integers(0, 256, (M, 3), dtype=np.uint8)),
         normals=torch.from_numpy(normals / np.linalg.norm(normals, axis=1, keepdims=True)),
         segments=torch.from_numpy(segments),

@@ -34,7 +34,7 @@ def make_scene() -> Scene:
     K = np.array([[6.0, 0, 3.5], [0, 6.0, 2.5], [0, 0, 1]])
     return Scene(rgb=torch.from_numpy(rng.integers(0, 256, (V, 3, H, W), dtype=np.uint8)),
                  depth=torch.from_numpy(depth), intrinsics=torch.from_numpy(np.tile(K, (V, 1, 1))),
-                 cam_to_world=torch.from_numpy(poses))
+                 cam_to_world=torch.from_numpy(poses).float())  # .sens stores float32 poses
 
 
 def header_bytes(version: int = SENS_VERSION, frames: int = 0) -> bytes:
