@@ -222,10 +222,11 @@ def arm_curve(out: Path, arm: str) -> list[dict]:
 def report(args: argparse.Namespace) -> int:
     arms = {arm: load_scores(args.out / arm / "heldout") for arm in args.arms
             if (args.out / arm / "heldout").is_dir()}
-    if BASE not in arms:
-        print(f"{args.out / BASE / 'heldout'}: the base arm is not scored yet", file=sys.stderr)
+    if not arms:
+        print(f"{args.out}: no arm is scored yet (run score first)", file=sys.stderr)
         return 1
-    scenes = sorted(arms[BASE].instance_stats)
+    # without the base arm (e.g. only `start`, the shipped weights): scores, no comparison
+    scenes = sorted(arms[BASE if BASE in arms else next(iter(arms))].instance_stats)
     results: dict = {"_meta": {"heldout_scenes": len(scenes), "resamples": args.resamples,
                                "method": "paired percentile bootstrap over scenes (same resample for both arms)",
                                "command": " ".join(sys.argv[1:])}}
@@ -247,13 +248,13 @@ def report(args: argparse.Namespace) -> int:
         entry = {"overrides": list(overrides), "hypothesis": hypothesis, "scores": headline,
                  "intervals_95": {k: _percentiles([d[k] for d in draws[arm]]) for k in headline},
                  "validation_curve": points}
-        if arm != BASE:
+        if arm != BASE and BASE in headlines:
             entry["vs_base"] = paired_difference(headline, headlines[BASE], draws[arm], draws[BASE])
         results[arm] = entry
         steps = points[-1]["step"] if points else (0 if arm == START else "?")
         diffs = []
         for key in ("AP50", "mIoU", "2d_AP50"):
-            if arm == BASE:
+            if "vs_base" not in entry:
                 diffs.append("–")
             else:
                 d = entry["vs_base"][key]
