@@ -18,13 +18,18 @@ from odinseg.errors import InputError
 from odinseg.train.hooks import HookBase
 
 
+def check_decay(decay: float) -> float:
+    """``decay`` as a float, or the one-line refusal of a value outside (0, 1)."""
+    if not 0.0 < decay < 1.0:
+        raise InputError(f"train.ema_decay: expected a value in (0, 1) (0 turns it off), got {decay}")
+    return float(decay)
+
+
 class WeightAverage:
     """The running average of ``model``'s state; ``decay`` in (0, 1)."""
 
     def __init__(self, model: torch.nn.Module, decay: float) -> None:
-        if not 0.0 < decay < 1.0:
-            raise InputError(f"train.ema_decay: expected a value in (0, 1) (0 turns it off), got {decay}")
-        self.decay = float(decay)
+        self.decay = check_decay(decay)
         self.updates = 0
         self.average = {name: value.detach().clone().float() if value.is_floating_point()
                         else value.detach().clone() for name, value in model.state_dict().items()}
@@ -74,8 +79,7 @@ class WeightAverageHook(HookBase):
     and validation hooks."""
 
     def __init__(self, decay: float) -> None:
-        WeightAverage(torch.nn.Linear(1, 1), decay)  # the one-line refusal of a bad decay, early
-        self.decay = decay
+        self.decay = check_decay(decay)  # refused when the hooks are built, before any step
         self.average: WeightAverage | None = None
         self._resumed: tuple[dict[str, torch.Tensor], int] | None = None
 
