@@ -137,15 +137,12 @@ def seen_classes(classes: ClassList, holdout: tuple[str, ...] | list[str]) -> Cl
 
 def scene_classes(folder: Path, classes: ClassList, label_column: str = "nyu40id") -> set[int]:
     """Class ids of ``classes`` that the annotated instances of scene ``folder`` carry."""
-    import json
-
-    from odinseg.data.scannet import _find_label_tsv, aggregation_path, read_label_tsv
+    from odinseg.data.scannet import _find_label_tsv, _read_json, aggregation_path, read_label_tsv
 
     path = aggregation_path(folder)
-    try:
-        groups = json.loads(path.read_text(encoding="utf-8"))["segGroups"]
-    except (OSError, ValueError, KeyError) as error:
-        raise InputError(f"{path}: expected a ScanNet aggregation file with segGroups ({error})") from None
+    groups = _read_json(path).get("segGroups")
+    if not isinstance(groups, list):
+        raise InputError(f"{path}: expected a ScanNet aggregation file with a segGroups list")
     labels = read_label_tsv(_find_label_tsv(folder, None), label_column)
     known = set(classes.ids)
     return {labels[g["label"]] for g in groups if labels.get(g["label"]) in known}
