@@ -1,0 +1,89 @@
+"""Frame statistics of odinseg.data.synthetic.realism against analytic values, at 480x640."""
+
+import math
+
+import numpy as np
+import pytest
+
+from odinseg.data.synthetic.realism import (
+    depth_hole_fraction,
+    depth_noise_by_range,
+    edge_density,
+    frame_statistics,
+    mean_saturation,
+    rms_contrast,
+    sharpness,
+)
+
+H, W = 480, 640
+
+
+def test_hole_fraction_counts_zero_and_non_finite_depth():
+    depth = np.full((H, W), 2.0)
+    depth[:10] = 0.0
+    depth[10:15] = np.nan
+    depth[15, :40] = np.inf
+    depth[16, :20] = -1.0
+    assert depth_hole_fraction(depth) == pytest.approx((15 * W + 40 + 20) / (H * W), abs=0)
+
+
+@pytest.mark.parametrize("sigma", [0.002, 0.006])
+def test_depth_noise_recovers_the_std_of_independent_noise_on_a_slanted_plane(sigma):
+    rng = np.random.default_rng(0)
+    u = np.arange(W)[None, :]
+    plane = np.broadcast_to(1.2 + 0.0008 * u, (H, W))  # 1.2 .. 1.71 m: one bin, slanted
+    noise = depth_noise_by_range(plane + rng.normal(0, sigma, (H, W)))
+    assert noise["1-2"] == pytest.approx(sigma, rel=0.03)
+    assert math.isnan(noise["0.5-1"]) and math.isnan(noise["3-5"])  # no samples there
+
+
+def test_depth_noise_ignores_holes_and_steps():
+    rng = np.random.default_rng(1)
+    depth = 2.5 + rng.normal(0, 0.003, (H, W))
+    depth[:, ::7] = 0.0  # holes break the triples
+    depth[:, 300:] += 0.4  # a step: one residual of 0.2 m, left out by max_jump
+    assert depth_noise_by_range(depth)["2-3"] == pytest.approx(0.003, rel=0.05)
+
+
+def test_contrast_and_saturation_of_known_images():
+    half = np.zeros((H, W, 3), np.uint8)
+    half[:, W // 2:] = 255
+    assert rms_contrast(half) == pytest.approx(0.5, abs=1e-12)
+    assert mean_saturation(half) == 0.0  # black and white: no saturation (black counts 0)
+    red = np.zeros((H, W, 3), np.uint8)
+    red[..., 0] = 200
+    assert mean_saturation(red) == pytest.approx(1.0)
+    tint = np.full((H, W, 3), (200, 100, 50), np.uint8)
+    assert mean_saturation(tint) == pytest.approx(150 / 200)
+    assert rms_contrast(tint) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_edge_density_of_stripes_is_one_line_per_boundary():
+    stripes = np.zeros((H, W, 3), np.uint8)
+    for start in range(0, W, 16):
+        stripes[:, start:start + 8] = 255
+    boundaries = 2 * (W // 16) - 1
+    # Canny thins each boundary to a one-pixel line over the full height
+    assert edge_density(stripes) == pytest.approx(boundaries / W, rel=0.05)
+    assert edge_density(np.full((H, W, 3), 90, np.uint8)) == 0.0
+
+
+def test_sharpness_of_white_noise_and_blur():
+    import cv2
+
+    rng = np.random.default_rng(2)
+    gray = np.clip(np.rint(128 + rng.normal(0, 20, (H, W))), 0, 255)
+    rgb = np.repeat(gray[..., None], 3, axis=2).astype(np.uint8)
+    # 4-neighbour Laplacian weights 1,1,1,1,-4: variance 20 x the pixel variance
+    assert sharpness(rgb) == pytest.approx(20 * gray.var(), rel=0.02)
+    assert sharpness(cv2.GaussianBlur(rgb, (0, 0), 1.5)) < 0.05 * sharpness(rgb)
+
+
+def test_frame_statistics_names_every_statistic_and_refuses_wrong_shapes():
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+    stats = frame_statistics(rgb, np.full((H, W), 1.5))
+    assert {"depth_holes", "rms_contrast", "saturation", "edge_density", "sharpness",
+            "depth_noise_1-2m"} <= set(stats)
+    with pytest.raises(ValueError, match=r"rgb: expected \[H,W,3\]"):
+        rms_contrast(rgb[..., 0])
