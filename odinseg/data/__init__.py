@@ -23,6 +23,7 @@ _EXPORTS: dict[str, str] = {
     "write_sens": "odinseg.data.sens",
     "inpaint_depth": "odinseg.data.depth",
     "read_scene": "odinseg.data.formats",
+    "iter_frames": "odinseg.data.formats",
     "detect_format": "odinseg.data.formats",
     "align_up": "odinseg.data.gravity",
     "scene_floor": "odinseg.data.gravity",

@@ -35,7 +35,7 @@ import stat
 import time
 import warnings
 from collections import OrderedDict
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -591,23 +591,48 @@ def read_scannet_scene(
         raise InputError(f"{folder}: scene folder not found")
     image_size = check_read_options(frame_stride, max_frames, image_size, depth_scale)
     scene_id = scene_name(folder) if load_mesh else folder.name
+    views = list(tqdm(iter_scannet_views(folder, frame_stride=frame_stride, max_frames=max_frames, frames=frames,
+                                         load_labels=load_labels, label_tsv=label_tsv, depth_scale=depth_scale,
+                                         label_column=label_column),
+                      desc=f"reading {folder.name}", unit="frame", disable=None, leave=False))
+    point_fields = read_scannet_points(folder, load_labels=load_labels, label_tsv=label_tsv,
+                                       label_column=label_column) if load_mesh else {}
+    return assemble_scene(views, np.stack([view["K"] for view in views]), image_size=image_size,
+                          inpaint_depth=inpaint_depth, source=str(folder), scene_id=scene_id, **point_fields)
+
+
+def iter_scannet_views(folder: str | Path, *, frame_stride: int = 1, max_frames: int | None = None,
+                       frames: Sequence[int] | None = None, load_labels: bool = False,
+                       label_tsv: str | Path | None = None, depth_scale: float = 1000.0,
+                       label_column: str = "nyu40id") -> Iterator[dict]:
+    """The views of a ScanNet-layout folder, read one at a time (options as
+    :func:`read_scannet_scene`, which stacks them): ``color`` [h,w,3] uint8 as stored,
+    ``depth`` [H,W] float32 metres, ``K`` [3,3] of the depth pixels, ``pose`` [4,4],
+    ``frame_id`` and, with load_labels, ``semantic`` / ``instance`` [h,w] int32. The frame list
+    and poses are checked before the first view is read; a frame repeated in ``frames`` is read
+    once (the same view again)."""
+    folder = Path(folder)
+    check_read_options(frame_stride, max_frames, None, depth_scale)
     files, poses, frame_ids = _scene_frames(folder, frame_stride, max_frames, frames)
-
     intrinsics, intrinsics_at_depth = _read_frame_intrinsics(folder, frame_ids)
-
     label_dirs = {name: folder / sub for name, sub in (("semantic", "label-filt"), ("instance", "instance-filt"))
                   if load_labels and (folder / sub).is_dir()}
     id_map: dict[int, int] = {}
     if "semantic" in label_dirs:
         id_map = read_label_id_map(_find_label_tsv(folder, label_tsv), label_column)
+    return _scannet_views(folder, files, poses, frame_ids, intrinsics, intrinsics_at_depth, label_dirs, id_map,
+                          depth_scale, repeats=frames is not None)
 
-    read: dict[int, dict] = {}  # frame number -> view (a repeated frame is read once)
-    views = []
+
+def _scannet_views(folder: Path, files: dict, poses: dict, frame_ids: list[int], intrinsics: np.ndarray,
+                   intrinsics_at_depth: bool, label_dirs: dict[str, Path], id_map: dict[int, int],
+                   depth_scale: float, *, repeats: bool) -> Iterator[dict]:
+    read: dict[int, dict] = {}  # frame number -> view, when frames may repeat
     color_hw = depth_hw = None
     unknown_ids: set[int] = set()
-    for i in tqdm(frame_ids, desc=f"reading {folder.name}", unit="frame", disable=None, leave=False):
+    for v, i in enumerate(frame_ids):
         if i in read:
-            views.append(read[i])
+            yield read[i]
             continue
         color = read_color_image(files["color"][i])
         raw_depth = read_png16(files["depth"][i])
@@ -619,8 +644,10 @@ def read_scannet_scene(
         if raw_depth.shape != depth_hw:
             raise InputError(f"{files['depth'][i]}: size {raw_depth.shape[1]}x{raw_depth.shape[0]} differs "
                              f"from the first depth frame's {depth_hw[1]}x{depth_hw[0]}")
+        K = intrinsics[v] if intrinsics.ndim == 3 else intrinsics
         view = {"color": color, "depth": (raw_depth / np.float32(depth_scale)).astype(np.float32),
-                "pose": poses[i], "frame_id": i}
+                "pose": poses[i], "frame_id": i,
+                "K": K if intrinsics_at_depth else resize_intrinsics(K, color_hw, depth_hw)}
         for name, directory in label_dirs.items():
             label = read_label_image(directory / f"{i}.png")
             if name == "semantic":
@@ -628,18 +655,12 @@ def read_scannet_scene(
                 unknown_ids.update(int(x) for x in values if x != 0 and x not in id_map)
                 label = np.array([id_map.get(int(x), 0) for x in values], dtype=np.int32)[inverse].reshape(label.shape)
             view[name] = label
-        read[i] = view
-        views.append(view)
+        if repeats:
+            read[i] = view
+        yield view
     if unknown_ids:
         warnings.warn(f"{folder / 'label-filt'}: label ids {sorted(unknown_ids)[:20]} are not in the label "
                       "tsv; those pixels are unlabelled (0)", stacklevel=2)
-
-    point_fields = read_scannet_points(folder, load_labels=load_labels, label_tsv=label_tsv,
-                                       label_column=label_column) if load_mesh else {}
-    if not intrinsics_at_depth:
-        intrinsics = resize_intrinsics(intrinsics, color_hw, depth_hw)
-    return assemble_scene(views, intrinsics, image_size=image_size, inpaint_depth=inpaint_depth,
-                          source=str(folder), scene_id=scene_id, **point_fields)
 
 
 # ----------------------------------------------------------------------------- writer

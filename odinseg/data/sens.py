@@ -185,14 +185,33 @@ def iter_sens_frames(path: str | Path, *, frame_stride: int = 1) -> Iterator[tup
 
 def read_sens(path: str | Path, *, frame_stride: int = 1, max_frames: int | None = None,
               image_size: tuple[int, int] | None = None, inpaint_depth: bool = False) -> Scene:
-    """A .sens file -> Scene (views only; ``frame_ids`` are frame indices in the file).
-
-    Frames with non-finite poses are skipped (one warning); ``max_frames`` counts kept frames
-    and stops reading once reached. Other options as :func:`read_scannet_scene`.
-    """
+    """A .sens file -> Scene (views only; ``frame_ids`` are frame indices in the file): the
+    views of :func:`iter_sens_views`, stacked. Other options as :func:`read_scannet_scene`."""
     path = _existing(path)
     image_size = check_read_options(frame_stride, max_frames, image_size, 1.0)
-    views: list[dict] = []
+    views = list(iter_sens_views(path, frame_stride=frame_stride, max_frames=max_frames))
+    return assemble_scene(views, sens_depth_intrinsics(read_sens_header(path)), image_size=image_size,
+                          inpaint_depth=inpaint_depth, source=str(path), scene_id=path.stem)
+
+
+def sens_depth_intrinsics(header: SensHeader) -> np.ndarray:
+    """K [3,3] of the depth images: the stored depth calibration, else (none stored) the
+    colour camera's at the depth resolution."""
+    K_depth = header.intrinsic_depth[:3, :3].astype(np.float64)
+    if K_depth[0, 0] > 0 and K_depth[1, 1] > 0:
+        return K_depth
+    return resize_intrinsics(header.intrinsic_color[:3, :3], header.color_size, header.depth_size)
+
+
+def iter_sens_views(path: str | Path, *, frame_stride: int = 1, max_frames: int | None = None) -> Iterator[dict]:
+    """The kept frames of a .sens file, one at a time: ``color`` [Hc,Wc,3] uint8, ``depth``
+    [Hd,Wd] float32 metres, ``pose`` [4,4], ``frame_id`` (the index in the file).
+
+    Frames with non-finite poses are skipped (one warning when the reading ends); ``max_frames``
+    counts kept frames and stops reading once reached; no frame kept is an InputError.
+    """
+    path = _existing(path)
+    kept = 0
     poses: dict[int, np.ndarray] = {}
     for header, frame in iter_sens_frames(path, frame_stride=frame_stride):
         pose = frame.camera_to_world
@@ -202,20 +221,14 @@ def read_sens(path: str | Path, *, frame_stride: int = 1, max_frames: int | None
         if invalid_pose_views(torch.from_numpy(pose)[None])[0]:
             raise InputError(f"{path}: frame {frame.index}: pose is not a rigid transform "
                              "(rotation orthonormal within 1e-3, det +1, last row 0 0 0 1)")
-        views.append({"color": frame.color, "pose": pose, "frame_id": frame.index,
-                      "depth": (frame.depth / np.float32(header.depth_shift)).astype(np.float32)})
-        if max_frames is not None and len(views) >= max_frames:
+        kept += 1
+        yield {"color": frame.color, "pose": pose, "frame_id": frame.index,
+               "depth": (frame.depth / np.float32(header.depth_shift)).astype(np.float32)}
+        if max_frames is not None and kept >= max_frames:
             break
     if not poses:
         raise InputError(f"{path}: .sens file has no frames")
     select_frames(list(poses), poses, max_frames=None, source=str(path))  # warns; raises if none kept
-    K_depth = header.intrinsic_depth[:3, :3].astype(np.float64)
-    if K_depth[0, 0] > 0 and K_depth[1, 1] > 0:
-        intrinsics = K_depth
-    else:  # no depth calibration stored: the colour camera's, at the depth resolution
-        intrinsics = resize_intrinsics(header.intrinsic_color[:3, :3], header.color_size, header.depth_size)
-    return assemble_scene(views, intrinsics, image_size=image_size, inpaint_depth=inpaint_depth,
-                          source=str(path), scene_id=path.stem)
 
 
 def write_sens(scene: Scene, path: str | Path, *, color_format: str = "jpeg", depth_shift: float = 1000.0,

@@ -2,9 +2,10 @@
 
 Each format is one module here, registered with :func:`register` together with its
 detection rule (what the path holds); :func:`detect_format` tries them in registration
-order and :func:`read_scene` dispatches. Every reader returns a :class:`odinseg.data.Scene`
-in OpenCV camera-to-world axes and metres, whatever the format's own conventions
-(:mod:`odinseg.geometry.cameras`).
+order and :func:`iter_frames` dispatches. Every reader returns a :class:`FrameStream`: the
+capture's frames, read one at a time, in OpenCV camera-to-world axes and metres, whatever the
+format's own conventions (:mod:`odinseg.geometry.cameras`); :func:`read_scene` stacks them
+into a :class:`odinseg.data.Scene`.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from odinseg.data.formats.common import ReadOptions
+from odinseg.data.formats.common import Frame, FrameStream, ReadOptions
 from odinseg.errors import InputError
 
 if TYPE_CHECKING:
@@ -27,8 +28,8 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 @dataclass(frozen=True)
 class Format:
     """A registered capture format: ``detect(path) -> bool`` on an existing path, and
-    ``read(path, options, **extra) -> Scene``; ``extra_options`` names the keyword options
-    beyond :class:`ReadOptions` it takes."""
+    ``read(path, options, **extra) -> FrameStream`` (its frames, read lazily);
+    ``extra_options`` names the keyword options beyond :class:`ReadOptions` it takes."""
 
     name: str
     detect: Callable[[Path], bool]
@@ -46,7 +47,7 @@ _loaded = False
 
 def register(name: str, *, detect: Callable[[Path], bool], description: str,
              extra_options: tuple[str, ...] = ()) -> Callable:
-    """Decorator registering ``read(path, options, **extra) -> Scene`` as format ``name``."""
+    """Decorator registering ``read(path, options, **extra) -> FrameStream`` as format ``name``."""
     def wrap(read: Callable) -> Callable:
         FORMATS[name] = Format(name, detect, read, description, extra_options)
         return read
@@ -82,17 +83,14 @@ def detect_format(path: str | Path) -> str:
     raise InputError(f"{path}: not a recognised capture ({kinds}; or an image file)")
 
 
-def read_scene(path: str | Path, *, format: str | None = None, intrinsics=None,
-               depth_scale: float | None = None, frame_stride: int = 1, max_frames: int | None = None,
-               load_mesh: bool = True, **extra) -> Scene:
-    """Read a capture at ``path`` into a Scene (OpenCV camera-to-world, metres).
-
-    format: a name from :func:`formats` (default: detected). intrinsics (fx, fy, cx, cy),
-    depth_scale, frame_stride, max_frames: :class:`ReadOptions`. Format-specific keywords
-    (e.g. a bag's topics) go in ``extra``; one the format does not take raises InputError.
+def iter_frames(path: str | Path, *, format: str | None = None, intrinsics=None,
+                depth_scale: float | None = None, frame_stride: int = 1, max_frames: int | None = None,
+                load_mesh: bool = True, **extra) -> FrameStream:
+    """Read a capture at ``path`` lazily: a :class:`FrameStream` whose ``intrinsics`` [3,3]
+    and ``hw`` are the first frame's and whose iteration yields one :class:`Frame` at a time
+    (OpenCV camera-to-world, metres), so a long capture is never held whole (``--stream``).
+    Options as :func:`read_scene`; bad options, a bad capture and a bad first frame raise now.
     """
-    from odinseg.data.formats.common import check_scene_depth
-
     options = ReadOptions(intrinsics=intrinsics, depth_scale=depth_scale, frame_stride=frame_stride,
                           max_frames=max_frames, load_mesh=load_mesh)
     path = Path(path)
@@ -110,9 +108,21 @@ def read_scene(path: str | Path, *, format: str | None = None, intrinsics=None,
     if unknown:
         raise InputError(f"{unknown[0]}: not an option of the {name} reader "
                          f"(it takes {', '.join(entry.extra_options) or 'no extra options'})")
-    scene = entry.read(path, options, **extra)
-    check_scene_depth(scene, path)
-    return scene
+    return entry.read(path, options, **extra)
+
+
+def read_scene(path: str | Path, **options) -> Scene:
+    """Read a capture at ``path`` into a Scene (OpenCV camera-to-world, metres): the frames of
+    :func:`iter_frames` stacked, with a ScanNet folder's mesh as target points.
+
+    format: a name from :func:`formats` (default: detected). intrinsics (fx, fy, cx, cy),
+    depth_scale, frame_stride, max_frames, load_mesh: :class:`ReadOptions`. Format-specific
+    keywords (e.g. a bag's topics) go in ``options`` too; one the format does not take raises
+    InputError.
+    """
+    from odinseg.data.formats.common import stack_views
+
+    return stack_views(iter_frames(path, **options))
 
 
 def read_color_frames(path: str | Path, *, frame_stride: int = 1, max_frames: int | None = None,
@@ -166,6 +176,5 @@ def read_image(path: str | Path):
     return read_color(Path(path), upright=True)
 
 
-__all__ = ["FORMATS", "Format", "ReadOptions", "detect_format", "formats", "read_color_frames", "read_image",
-           "read_scene",
-           "register"]
+__all__ = ["FORMATS", "Format", "Frame", "FrameStream", "ReadOptions", "detect_format", "formats", "iter_frames",
+           "read_color_frames", "read_image", "read_scene", "register"]

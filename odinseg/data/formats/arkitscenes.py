@@ -24,15 +24,15 @@ import numpy as np
 
 from odinseg.data.formats import register
 from odinseg.data.formats.common import (
+    FrameStream,
     ReadOptions,
     check_depth_scale,
+    frame_stream,
     read_color,
     read_depth_png,
     set_images,
-    stack_views,
     views_to_load,
 )
-from odinseg.data.scene import Scene
 from odinseg.errors import InputError
 from odinseg.geometry.cameras import axis_angle_to_matrix, invert_rigid
 
@@ -86,7 +86,7 @@ def _pincam(path: Path, video_id: str, stamp: str) -> Path | None:
 
 @register("arkitscenes", detect=detect,
           description="ARKitScenes raw (folder with lowres_wide/ lowres_depth/ lowres_wide.traj)")
-def read(path: Path, options: ReadOptions) -> Scene:
+def read(path: Path, options: ReadOptions) -> FrameStream:
     depth_scale = options.scale(DEFAULT_DEPTH_SCALE)
     stamps, poses = read_traj(path / "lowres_wide.traj")
     depth_files = {}
@@ -112,29 +112,30 @@ def read(path: Path, options: ReadOptions) -> Scene:
                          f"frame (poses {stamps.min():.3f}-{stamps.max():.3f} s, frames "
                          f"{min(depth_files):.3f}-{max(depth_files):.3f} s)")
     views = views[:: options.frame_stride]
-    for number, view in enumerate(views_to_load(views, options)):
-        video_id, stamp = view["video_id"], view["stamp"]
-        color_file = path / "lowres_wide" / f"{video_id}_{stamp}.png"
-        depth = read_depth_png(Path(view["name"]), depth_scale)
-        if number == 0:
-            check_depth_scale(depth, view["name"], depth_scale)
-        color = read_color(color_file)
-        pincam = _pincam(path, video_id, stamp)
-        if pincam is not None:
-            K, hw = read_pincam(pincam)
-            if hw != tuple(color.shape[:2]):
-                raise InputError(f"{pincam}: intrinsics for {hw[1]}x{hw[0]} but {color_file.name} is "
-                                 f"{color.shape[1]}x{color.shape[0]}")
-        elif options.intrinsics is not None:
-            K = options.intrinsics_matrix()
-        else:
-            raise InputError(f"{path / 'lowres_wide_intrinsics'}: no {video_id}_{stamp}.pincam (within 1 ms); "
-                             "pass --intrinsics fx,fy,cx,cy")
-        if tuple(depth.shape) != tuple(color.shape[:2]):
-            raise InputError(f"{view['name']}: depth {depth.shape[1]}x{depth.shape[0]} but lowres_wide is "
-                             f"{color.shape[1]}x{color.shape[0]} (ARKitScenes registers them at one size)")
-        set_images(view, color=color, depth=depth, K=K)
-    for view in views:
-        view.pop("stamp")
-        view.pop("video_id")
-    return stack_views(views, source=path / "lowres_wide.traj", scene_id=path.name, options=options)
+
+    def loaded():
+        for number, view in enumerate(views_to_load(views, options)):
+            video_id, stamp = view["video_id"], view["stamp"]
+            color_file = path / "lowres_wide" / f"{video_id}_{stamp}.png"
+            depth = read_depth_png(Path(view["name"]), depth_scale)
+            if number == 0:
+                check_depth_scale(depth, view["name"], depth_scale)
+            color = read_color(color_file)
+            pincam = _pincam(path, video_id, stamp)
+            if pincam is not None:
+                K, hw = read_pincam(pincam)
+                if hw != tuple(color.shape[:2]):
+                    raise InputError(f"{pincam}: intrinsics for {hw[1]}x{hw[0]} but {color_file.name} is "
+                                     f"{color.shape[1]}x{color.shape[0]}")
+            elif options.intrinsics is not None:
+                K = options.intrinsics_matrix()
+            else:
+                raise InputError(f"{path / 'lowres_wide_intrinsics'}: no {video_id}_{stamp}.pincam (within 1 ms); "
+                                 "pass --intrinsics fx,fy,cx,cy")
+            if tuple(depth.shape) != tuple(color.shape[:2]):
+                raise InputError(f"{view['name']}: depth {depth.shape[1]}x{depth.shape[0]} but lowres_wide is "
+                                 f"{color.shape[1]}x{color.shape[0]} (ARKitScenes registers them at one size)")
+            set_images(view, color=color, depth=depth, K=K)
+            yield view
+
+    return frame_stream(views, loaded(), source=path / "lowres_wide.traj", scene_id=path.name)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import re
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -173,45 +173,113 @@ def set_images(view: dict, *, color: np.ndarray, depth: np.ndarray, K: np.ndarra
     view.update(color=resize_image(color, hw, nearest=False), depth=depth, K=np.asarray(K, dtype=np.float64))
 
 
-def stack_views(views: list[dict], *, source: str | Path, scene_id: str, options: ReadOptions,
-                **scene_fields) -> Scene:
-    """Per-frame views -> a Scene at the first view's depth resolution.
+@dataclass
+class Frame:
+    """One posed RGB-D frame as every reader yields it: ``rgb [H,W,3] uint8`` (the colour at
+    the depth pixels), ``depth [H,W] float32`` metres (0 = no reading), ``intrinsics [3,3]``
+    float64 pinhole K of these pixels, ``cam_to_world [4,4]`` float64 OpenCV camera-to-world
+    (finite and rigid), ``frame_id`` the capture's frame number, ``frame_name`` its name as the
+    capture spells it (a file stem) or None."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    intrinsics: np.ndarray
+    cam_to_world: np.ndarray
+    frame_id: int
+    frame_name: str | None = None
+
+
+class FrameStream:
+    """A capture read lazily, one frame at a time: what :func:`odinseg.data.formats.iter_frames`
+    returns and :func:`odinseg.data.formats.read_scene` stacks.
+
+    ``intrinsics`` [3,3] and ``hw`` (H, W) are the first frame's, read when the stream is
+    made (so a bad capture fails before anything runs); every frame is brought to ``hw``
+    (depth nearest, K with it, as :func:`stack_views` does). Iterate once for :class:`Frame`
+    objects; only the frame being yielded is held. Iterating to the end checks that some frame
+    had a depth reading. ``scene_id`` names the scene; ``point_fields()`` gives the target
+    points a format stores beside its frames (the ScanNet layout's mesh; {} otherwise).
+    """
+
+    def __init__(self, views: Iterator[dict], *, source: str | Path, scene_id: str,
+                 point_fields: Callable[[], dict] | None = None) -> None:
+        self.source, self.scene_id = str(source), str(scene_id)
+        self._point_fields = point_fields
+        self._views = iter(views)
+        first = next(self._views, None)
+        if first is None:
+            raise InputError(f"{source}: no frame to read")
+        self._first: Frame | None = _frame_of(first)
+        self.intrinsics = self._first.intrinsics
+        self.hw: tuple[int, int] = tuple(self._first.depth.shape)
+
+    def point_fields(self) -> dict:
+        return {} if self._point_fields is None else self._point_fields()
+
+    def __iter__(self) -> Iterator[Frame]:
+        if self._first is None:
+            raise InputError(f"{self.source}: frames already read (a FrameStream is read once)")
+        frame, self._first = self._first, None
+        count, any_depth = 0, False
+        while frame is not None:
+            hw = tuple(frame.depth.shape)
+            if hw != self.hw:
+                frame.rgb = resize_image(frame.rgb, self.hw, nearest=False)
+                frame.depth = resize_image(frame.depth, self.hw, nearest=True)
+                frame.intrinsics = resize_intrinsics(frame.intrinsics, hw, self.hw)
+            count += 1
+            any_depth = any_depth or bool((frame.depth > 0).any())
+            yield frame
+            view = next(self._views, None)
+            frame = None if view is None else _frame_of(view)
+        if not any_depth:
+            raise InputError(f"{self.source}: no valid depth reading in any of its {count} frames (all 0); "
+                             "3D mode needs depth (check the depth files and --depth-scale)")
+
+
+def _frame_of(view: dict) -> Frame:
+    """A view with images (:func:`set_images`) -> a Frame; the images leave the view, so a
+    reader's list of views keeps only metadata."""
+    return Frame(rgb=view.pop("color"), depth=view.pop("depth"), intrinsics=view.pop("K"),
+                 cam_to_world=np.asarray(view["pose"], dtype=np.float64), frame_id=int(view["frame_id"]),
+                 frame_name=None if view.get("frame_name") is None else str(view["frame_name"]))
+
+
+def frame_stream(views: list[dict], loaded: Iterator[dict], *, source: str | Path, scene_id: str,
+                 point_fields: Callable[[], dict] | None = None) -> FrameStream:
+    """The stream of a reader that knows every frame's pose before reading images.
 
     views[i]: ``pose`` [4,4] OpenCV camera-to-world of the depth pixels, ``frame_id`` int,
-    ``name`` (a file name for messages), and for the views :func:`views_to_load` picks the
-    images stored by :func:`set_images`. Views with non-finite poses are dropped (one warning),
-    then at most ``options.max_frames`` kept. Depth of another size than the first view's is
-    resized (nearest, K with it).
+    ``name`` (a file name for messages), optional ``frame_name``; frames with non-finite poses
+    are dropped now (one warning). loaded: yields the views :func:`views_to_load` picks, in
+    order, each with its images stored by :func:`set_images`.
     """
-    finite = [view for view in views if np.isfinite(view["pose"]).all()]
-    if len(finite) < len(views):
-        lost = [view["frame_id"] for view in views if not np.isfinite(view["pose"]).all()]
+    lost = [view["frame_id"] for view in views if not np.isfinite(view["pose"]).all()]
+    if lost:
         shown = ", ".join(map(str, lost[:20])) + (" ..." if len(lost) > 20 else "")
         warnings.warn(f"{source}: skipping {len(lost)} frames with non-finite poses: {shown}", stacklevel=3)
-    if not finite:
+    if len(lost) == len(views):
         raise InputError(f"{source}: no frame with a finite camera pose left ({len(views)} skipped)")
-    finite = finite[: options.max_frames]
-    out_hw = tuple(finite[0]["depth"].shape)
-    num_views = len(finite)
-    rgb = np.empty((num_views, *out_hw, 3), dtype=np.uint8)
-    depth = np.empty((num_views, *out_hw), dtype=np.float32)
-    intrinsics = np.empty((num_views, 3, 3), dtype=np.float64)
-    for v, view in enumerate(finite):
-        hw = tuple(view["depth"].shape)
-        rgb[v] = resize_image(view["color"], out_hw, nearest=False)
-        depth[v] = resize_image(view["depth"], out_hw, nearest=True)
-        intrinsics[v] = resize_intrinsics(view["K"], hw, out_hw)
-    return Scene(
-        rgb=torch.from_numpy(rgb).permute(0, 3, 1, 2).contiguous(),
-        depth=torch.from_numpy(depth),
-        intrinsics=torch.from_numpy(intrinsics.astype(np.float32)),
-        cam_to_world=torch.from_numpy(np.stack([view["pose"] for view in finite]).astype(np.float32)),
-        frame_ids=[int(view["frame_id"]) for view in finite],
-        frame_names=([str(view["frame_name"]) for view in finite]
-                     if all("frame_name" in view for view in finite) else None),
-        scene_id=scene_id,
+    return FrameStream(loaded, source=source, scene_id=scene_id, point_fields=point_fields)
+
+
+def stack_views(stream: FrameStream, **scene_fields) -> Scene:
+    """Every frame of ``stream`` -> one Scene at the first frame's depth resolution (its
+    ``point_fields()`` and ``scene_fields`` added)."""
+    frames = list(stream)
+    scene = Scene(
+        rgb=torch.from_numpy(np.stack([frame.rgb for frame in frames])).permute(0, 3, 1, 2).contiguous(),
+        depth=torch.from_numpy(np.stack([frame.depth for frame in frames]).astype(np.float32, copy=False)),
+        intrinsics=torch.from_numpy(np.stack([frame.intrinsics for frame in frames]).astype(np.float32)),
+        cam_to_world=torch.from_numpy(np.stack([frame.cam_to_world for frame in frames]).astype(np.float32)),
+        frame_ids=[frame.frame_id for frame in frames],
+        frame_names=([frame.frame_name for frame in frames]
+                     if all(frame.frame_name is not None for frame in frames) else None),
+        scene_id=stream.scene_id,
+        **stream.point_fields(),
         **scene_fields,
     )
+    return scene
 
 
 def read_json(path: Path) -> dict:

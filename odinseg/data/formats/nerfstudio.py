@@ -28,19 +28,19 @@ import numpy as np
 
 from odinseg.data.formats import register
 from odinseg.data.formats.common import (
+    FrameStream,
     ReadOptions,
     check_depth_scale,
     check_rigid,
     depth_intrinsics,
+    frame_stream,
     natural_key,
     read_color,
     read_depth_png,
     read_json,
     set_images,
-    stack_views,
     views_to_load,
 )
-from odinseg.data.scene import Scene
 from odinseg.errors import InputError
 from odinseg.geometry.cameras import opengl_to_opencv
 
@@ -123,7 +123,7 @@ def _camera(meta: dict, frame: dict, source: str, options: ReadOptions
 
 
 @register("nerfstudio", detect=detect, description="nerfstudio transforms.json")
-def read(path: Path, options: ReadOptions) -> Scene:
+def read(path: Path, options: ReadOptions) -> FrameStream:
     json_path = _json_path(path)
     meta = read_json(json_path)
     frames = meta.get("frames")
@@ -150,27 +150,36 @@ def read(path: Path, options: ReadOptions) -> Scene:
             matrix = np.vstack([matrix, [0, 0, 0, 1.0]])
         views.append({"pose": opengl_to_opencv(check_rigid(matrix, source)), "frame_id": position,
                       "name": source, "frame": frame})
-    for number, view in enumerate(views_to_load(views, options)):
-        frame, source = view.pop("frame"), view["name"]
-        K, hw, coefficients, model = _camera(meta, frame, source, options)
-        color_path = base / PurePosixPath(str(frame["file_path"]))
-        depth_path = base / PurePosixPath(str(frame["depth_file_path"]))
-        if depth_path.suffix.lower() != ".png":
-            raise InputError(f"{depth_path}: expected a 16-bit PNG depth map (depth_unit_scale_factor "
-                             "units, millimetres by default)")
-        color = read_color(color_path)
-        depth = read_depth_png(depth_path, depth_scale)
-        if hw is not None and tuple(color.shape[:2]) != hw:
-            raise InputError(f"{color_path}: image is {color.shape[1]}x{color.shape[0]} but transforms.json "
-                             f"says w={hw[1]} h={hw[0]}")
-        if number == 0:
-            check_depth_scale(depth, depth_path, depth_scale)
-        K_depth = depth_intrinsics(K, color.shape[:2], depth.shape, depth_source=depth_path,
-                                   option="transforms.json holds the image's intrinsics only; export "
-                                          "depth at the image's aspect ratio")
-        if any(coefficients.values()) or model == "OPENCV_FISHEYE":
-            color, _ = undistort_image(color, K, coefficients, model, nearest=False)
-            depth, valid = undistort_image(depth, K_depth, coefficients, model, nearest=True)
-            depth = np.where(valid, depth, 0.0).astype(np.float32)
-        set_images(view, color=color, depth=depth, K=K_depth)
-    return stack_views(views, source=json_path, scene_id=base.name, options=options)
+
+    def loaded():
+        for number, view in enumerate(views_to_load(views, options)):
+            yield _load_view(view, number, meta, base, depth_scale, options)
+
+    return frame_stream(views, loaded(), source=json_path, scene_id=base.name)
+
+
+def _load_view(view: dict, number: int, meta: dict, base: Path, depth_scale: float, options: ReadOptions) -> dict:
+    """Read one frame's images into ``view`` (undistorted; depth K rescaled to its size)."""
+    frame, source = view["frame"], view["name"]
+    K, hw, coefficients, model = _camera(meta, frame, source, options)
+    color_path = base / PurePosixPath(str(frame["file_path"]))
+    depth_path = base / PurePosixPath(str(frame["depth_file_path"]))
+    if depth_path.suffix.lower() != ".png":
+        raise InputError(f"{depth_path}: expected a 16-bit PNG depth map (depth_unit_scale_factor "
+                         "units, millimetres by default)")
+    color = read_color(color_path)
+    depth = read_depth_png(depth_path, depth_scale)
+    if hw is not None and tuple(color.shape[:2]) != hw:
+        raise InputError(f"{color_path}: image is {color.shape[1]}x{color.shape[0]} but transforms.json "
+                         f"says w={hw[1]} h={hw[0]}")
+    if number == 0:
+        check_depth_scale(depth, depth_path, depth_scale)
+    K_depth = depth_intrinsics(K, color.shape[:2], depth.shape, depth_source=depth_path,
+                               option="transforms.json holds the image's intrinsics only; export "
+                                      "depth at the image's aspect ratio")
+    if any(coefficients.values()) or model == "OPENCV_FISHEYE":
+        color, _ = undistort_image(color, K, coefficients, model, nearest=False)
+        depth, valid = undistort_image(depth, K_depth, coefficients, model, nearest=True)
+        depth = np.where(valid, depth, 0.0).astype(np.float32)
+    set_images(view, color=color, depth=depth, K=K_depth)
+    return view

@@ -30,16 +30,17 @@ from odinseg.data.formats import register
 from odinseg.data.formats.common import (
     ASPECT_TOLERANCE,
     COLOR_SUFFIXES,
+    FrameStream,
     ReadOptions,
     check_depth_scale,
     check_rigid,
+    frame_stream,
     natural_key,
     read_color,
     read_depth_file,
     set_images,
-    stack_views,
+    views_to_load,
 )
-from odinseg.data.scene import Scene
 from odinseg.errors import InputError
 from odinseg.geometry.cameras import color_at_depth_pixels
 
@@ -83,7 +84,7 @@ def _check_pairs(folder: Path, colors: dict, depths: dict, poses: dict) -> None:
 
 @register("plain", detect=detect,
           description="plain layout (folder with intrinsics.txt color/ depth/ pose/)")
-def read(path: Path, options: ReadOptions) -> Scene:
+def read(path: Path, options: ReadOptions) -> FrameStream:
     """Read a plain folder (module docstring). ``frame_ids`` are the frame names when all are
     integers, else positions 0..V-1 in natural order."""
     from odinseg.data.scannet import read_intrinsics_file, read_matrix
@@ -110,33 +111,32 @@ def read(path: Path, options: ReadOptions) -> Scene:
     names = sorted(colors, key=natural_key)[:: options.frame_stride]
     numeric = all(name.isdigit() for name in names)
     pose_of = {name: check_rigid(read_matrix(poses[name]), str(poses[name])) for name in names}
-    finite = [name for name in names if np.isfinite(pose_of[name]).all()]
-    wanted = set(finite[: options.max_frames])
-    views = []
-    first_color = first_depth = None
-    for i, name in enumerate(names):
-        view = {"pose": pose_of[name], "frame_id": int(name) if numeric else i, "name": str(colors[name]),
-                "frame_name": name}
-        views.append(view)
-        if name not in wanted:
-            continue
-        depth = read_depth_file(depths[name], depth_scale)
-        color = read_color(colors[name])
-        if first_depth is None:
-            check_depth_scale(depth, depths[name], depth_scale)
-            first_color, first_depth = (colors[name], color.shape[:2]), (depths[name], depth.shape)
-        for (first, hw), (file, shape) in ((first_color, (colors[name], color.shape[:2])),
-                                          (first_depth, (depths[name], depth.shape))):
-            if tuple(shape) != tuple(hw):
-                raise InputError(f"{file}: size {shape[1]}x{shape[0]} differs from {first.name}'s "
-                                 f"{hw[1]}x{hw[0]} (all frames of a folder must share one size)")
-        if K_color is not None:
-            color, depth = color_at_depth_pixels(color, depth, K_depth, K_color, color_from_depth)
-        elif color.shape[:2] != depth.shape:
-            ratio = (color.shape[1] / color.shape[0]) / (depth.shape[1] / depth.shape[0])
-            if abs(ratio - 1.0) > ASPECT_TOLERANCE:
-                raise InputError(f"{colors[name]}: colour {color.shape[1]}x{color.shape[0]} and depth "
-                                 f"{depth.shape[1]}x{depth.shape[0]} have different aspect ratios; give the "
-                                 "colour camera's K in color_intrinsics.txt (and depth_to_color.txt)")
-        set_images(view, color=color, depth=depth, K=K_depth)
-    return stack_views(views, source=folder / "pose", scene_id=folder.name, options=options)
+    views = [{"pose": pose_of[name], "frame_id": int(name) if numeric else i, "name": str(colors[name]),
+              "frame_name": name} for i, name in enumerate(names)]
+
+    def loaded():
+        first_color = first_depth = None
+        for view in views_to_load(views, options):
+            name = view["frame_name"]
+            depth = read_depth_file(depths[name], depth_scale)
+            color = read_color(colors[name])
+            if first_depth is None:
+                check_depth_scale(depth, depths[name], depth_scale)
+                first_color, first_depth = (colors[name], color.shape[:2]), (depths[name], depth.shape)
+            for (first, hw), (file, shape) in ((first_color, (colors[name], color.shape[:2])),
+                                              (first_depth, (depths[name], depth.shape))):
+                if tuple(shape) != tuple(hw):
+                    raise InputError(f"{file}: size {shape[1]}x{shape[0]} differs from {first.name}'s "
+                                     f"{hw[1]}x{hw[0]} (all frames of a folder must share one size)")
+            if K_color is not None:
+                color, depth = color_at_depth_pixels(color, depth, K_depth, K_color, color_from_depth)
+            elif color.shape[:2] != depth.shape:
+                ratio = (color.shape[1] / color.shape[0]) / (depth.shape[1] / depth.shape[0])
+                if abs(ratio - 1.0) > ASPECT_TOLERANCE:
+                    raise InputError(f"{colors[name]}: colour {color.shape[1]}x{color.shape[0]} and depth "
+                                     f"{depth.shape[1]}x{depth.shape[0]} have different aspect ratios; give the "
+                                     "colour camera's K in color_intrinsics.txt (and depth_to_color.txt)")
+            set_images(view, color=color, depth=depth, K=K_depth)
+            yield view
+
+    return frame_stream(views, loaded(), source=folder / "pose", scene_id=folder.name)

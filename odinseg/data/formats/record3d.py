@@ -33,14 +33,14 @@ import numpy as np
 
 from odinseg.data.formats import register
 from odinseg.data.formats.common import (
+    FrameStream,
     ReadOptions,
     check_rigid,
     depth_intrinsics,
+    frame_stream,
     set_images,
-    stack_views,
     views_to_load,
 )
-from odinseg.data.scene import Scene
 from odinseg.errors import InputError
 from odinseg.geometry.cameras import opengl_to_opencv, pose_from_translation_quaternion
 
@@ -79,7 +79,7 @@ def _color(archive: zipfile.ZipFile, name: str, source: str) -> np.ndarray:
 
 
 @register("record3d", detect=detect, description="Record3D .r3d file", extra_options=("min_confidence",))
-def read(path: Path, options: ReadOptions, *, min_confidence: int = DEFAULT_MIN_CONFIDENCE) -> Scene:
+def read(path: Path, options: ReadOptions, *, min_confidence: int = DEFAULT_MIN_CONFIDENCE) -> FrameStream:
     if min_confidence not in (0, 1, 2):
         raise InputError(f"min_confidence: expected 0, 1 or 2, got {min_confidence!r}")
     try:
@@ -111,22 +111,27 @@ def read(path: Path, options: ReadOptions, *, min_confidence: int = DEFAULT_MIN_
                   "name": f"{path} rgbd/{i}.jpg"} for i in frames][:: options.frame_stride]
         K_depth = depth_intrinsics(K, (h, w), (dh, dw), depth_source=f"{path} rgbd/*.depth",
                                    option="the metadata's K is the colour camera's only")
-        for view in views_to_load(views, options):
-            i = view["frame_id"]
-            source = f"{path} rgbd/{i}.depth"
-            raw = _decompress(archive.read(f"rgbd/{i}.depth"), source)
-            if len(raw) != dh * dw * 4:
-                raise InputError(f"{source}: {len(raw)} bytes, expected {dh}x{dw} float32 ({dh * dw * 4})")
-            depth = np.frombuffer(raw, dtype=np.float32).reshape(dh, dw).copy()
-            depth[~np.isfinite(depth)] = 0.0
-            if f"rgbd/{i}.conf" in names and min_confidence > 0:
-                confidence = np.frombuffer(_decompress(archive.read(f"rgbd/{i}.conf"), source), dtype=np.uint8)
-                if confidence.size == dh * dw:
-                    depth[confidence.reshape(dh, dw) < min_confidence] = 0.0
-            if f"rgbd/{i}.jpg" not in names:
-                raise InputError(f"{path}: rgbd/{i}.depth has no rgbd/{i}.jpg")
-            color = _color(archive, f"rgbd/{i}.jpg", f"{path} rgbd/{i}.jpg")
-            if tuple(color.shape[:2]) != (h, w):
-                raise InputError(f"{path} rgbd/{i}.jpg: {color.shape[1]}x{color.shape[0]}, metadata says {w}x{h}")
-            set_images(view, color=color, depth=depth, K=K_depth)
-    return stack_views(views, source=path, scene_id=path.stem, options=options)
+
+    def loaded():
+        with zipfile.ZipFile(path) as archive:  # the stream's own handle, closed when it ends
+            for view in views_to_load(views, options):
+                i = view["frame_id"]
+                source = f"{path} rgbd/{i}.depth"
+                raw = _decompress(archive.read(f"rgbd/{i}.depth"), source)
+                if len(raw) != dh * dw * 4:
+                    raise InputError(f"{source}: {len(raw)} bytes, expected {dh}x{dw} float32 ({dh * dw * 4})")
+                depth = np.frombuffer(raw, dtype=np.float32).reshape(dh, dw).copy()
+                depth[~np.isfinite(depth)] = 0.0
+                if f"rgbd/{i}.conf" in names and min_confidence > 0:
+                    confidence = np.frombuffer(_decompress(archive.read(f"rgbd/{i}.conf"), source), dtype=np.uint8)
+                    if confidence.size == dh * dw:
+                        depth[confidence.reshape(dh, dw) < min_confidence] = 0.0
+                if f"rgbd/{i}.jpg" not in names:
+                    raise InputError(f"{path}: rgbd/{i}.depth has no rgbd/{i}.jpg")
+                color = _color(archive, f"rgbd/{i}.jpg", f"{path} rgbd/{i}.jpg")
+                if tuple(color.shape[:2]) != (h, w):
+                    raise InputError(f"{path} rgbd/{i}.jpg: {color.shape[1]}x{color.shape[0]}, metadata says {w}x{h}")
+                set_images(view, color=color, depth=depth, K=K_depth)
+                yield view
+
+    return frame_stream(views, loaded(), source=path, scene_id=path.stem)

@@ -22,17 +22,17 @@ import numpy as np
 
 from odinseg.data.formats import register
 from odinseg.data.formats.common import (
+    FrameStream,
     ReadOptions,
     check_depth_scale,
     check_rigid,
+    frame_stream,
     read_color,
     read_depth_png,
     read_json,
     set_images,
-    stack_views,
     views_to_load,
 )
-from odinseg.data.scene import Scene
 from odinseg.errors import InputError
 
 DEFAULT_DEPTH_SCALE = 6553.5
@@ -72,7 +72,7 @@ def _camera(path: Path, options: ReadOptions) -> tuple[np.ndarray, float | None]
 
 
 @register("replica", detect=detect, description="Replica, NICE-SLAM layout (folder with results/ traj.txt)")
-def read(path: Path, options: ReadOptions) -> Scene:
+def read(path: Path, options: ReadOptions) -> FrameStream:
     K, file_scale = _camera(path, options)
     depth_scale = options.scale(DEFAULT_DEPTH_SCALE if file_scale is None else file_scale)
     colors = _numbered(path / "results", "frame", (".jpg", ".jpeg", ".png"))
@@ -96,10 +96,14 @@ def read(path: Path, options: ReadOptions) -> Scene:
         raise InputError(f"{traj}: {len(rows)} poses but frames go up to {ids[-1]} (one line per frame)")
     views = [{"pose": check_rigid(rows[i].reshape(4, 4), f"{traj} line {i + 1}"), "frame_id": i,
               "name": str(colors[i])} for i in ids][:: options.frame_stride]
-    for number, view in enumerate(views_to_load(views, options)):
-        i = view["frame_id"]
-        depth = read_depth_png(depths[i], depth_scale)
-        if number == 0:
-            check_depth_scale(depth, depths[i], depth_scale)
-        set_images(view, color=read_color(colors[i]), depth=depth, K=K)
-    return stack_views(views, source=path, scene_id=path.name, options=options)
+
+    def loaded():
+        for number, view in enumerate(views_to_load(views, options)):
+            i = view["frame_id"]
+            depth = read_depth_png(depths[i], depth_scale)
+            if number == 0:
+                check_depth_scale(depth, depths[i], depth_scale)
+            set_images(view, color=read_color(colors[i]), depth=depth, K=K)
+            yield view
+
+    return frame_stream(views, loaded(), source=path, scene_id=path.name)

@@ -44,16 +44,16 @@ import numpy as np
 
 from odinseg.data.formats import register
 from odinseg.data.formats.common import (
+    FrameStream,
     ReadOptions,
     check_depth_scale,
+    frame_stream,
     read_color,
     set_images,
-    stack_views,
     views_to_load,
 )
 from odinseg.data.formats.nerfstudio import undistort_image
 from odinseg.data.formats.tum import associate, interpolate_poses
-from odinseg.data.scene import Scene
 from odinseg.errors import InputError
 from odinseg.geometry.cameras import color_at_depth_pixels, quaternion_to_matrix
 
@@ -197,7 +197,7 @@ def _decode_depth(message, source: str, depth_scale: float) -> np.ndarray:
           extra_options=EXTRA_OPTIONS)
 def read(path: Path, options: ReadOptions, *, color_topic: str | None = None, depth_topic: str | None = None,
          color_info_topic: str | None = None, depth_info_topic: str | None = None, pose_topic: str | None = None,
-         pose_frame: str = "optical", depth_to_color=None, max_sync_ms: float = 20.0) -> Scene:
+         pose_frame: str = "optical", depth_to_color=None, max_sync_ms: float = 20.0) -> FrameStream:
     if pose_frame not in ("optical", "body"):
         raise InputError(f"pose_frame: expected 'optical' or 'body', got {pose_frame!r}")
     reader = _open(path)
@@ -209,7 +209,7 @@ def read(path: Path, options: ReadOptions, *, color_topic: str | None = None, de
 
 
 def _read(reader, path, options, color_topic, depth_topic, color_info_topic, depth_info_topic, pose_topic,
-          pose_frame, depth_to_color, max_sync) -> Scene:
+          pose_frame, depth_to_color, max_sync) -> FrameStream:
     connections = {conn.topic: conn for conn in reader.connections}
     color_topic = _pick(path, connections, color_topic, COLOR_SUFFIXES, "colour image", "color_topic")
     depth_topic = _pick(path, connections, depth_topic, DEPTH_SUFFIXES, "depth image", "depth_topic")
@@ -299,23 +299,43 @@ def _read(reader, path, options, color_topic, depth_topic, color_info_topic, dep
     views = [{"pose": poses[k], "frame_id": k, "name": f"{path} {color_topic} message {i}", "pair": (i, j)}
              for k, (i, j) in enumerate(pairs)][:: options.frame_stride]
 
-    # pass 2: decode the kept frames
-    wanted = {view["pair"][0]: view for view in views_to_load(views, options)}
-    wanted_depth = {view["pair"][1]: view for view in wanted.values()}
-    counters = {color_topic: 0, depth_topic: 0}
-    for conn, _, raw in reader.messages(connections=[connections[color_topic], connections[depth_topic]]):
-        index = counters[conn.topic]
-        counters[conn.topic] += 1
-        table = wanted if conn.topic == color_topic else wanted_depth
-        if index not in table:
-            continue
-        message = reader.deserialize(raw, conn.msgtype)
-        source = f"{path} {conn.topic} message {index}"
-        if conn.topic == color_topic:
-            table[index]["color"] = _decode_color(message, conn.msgtype, source)
-        else:
-            table[index]["depth"] = _decode_depth(message, source, depth_scale)
-    for number, view in enumerate(wanted.values()):
+    # pass 2 (as the stream is read, on its own handle): decode the kept frames, each yielded
+    # once its colour and depth messages have both arrived
+    topics = (color_topic, depth_topic)
+
+    def loaded():
+        wanted = {view["pair"][0]: view for view in views_to_load(views, options)}
+        wanted_depth = {view["pair"][1]: view for view in wanted.values()}
+        order = iter(wanted.values())
+        upcoming = next(order, None)
+        counters = {color_topic: 0, depth_topic: 0}
+        number = 0
+        bag = _open(path)
+        try:
+            chosen = [conn for conn in bag.connections if conn.topic in topics]
+            for conn, _, raw in bag.messages(connections=chosen):
+                index = counters[conn.topic]
+                counters[conn.topic] += 1
+                table = wanted if conn.topic == color_topic else wanted_depth
+                if index not in table:
+                    continue
+                message = bag.deserialize(raw, conn.msgtype)
+                source = f"{path} {conn.topic} message {index}"
+                if conn.topic == color_topic:
+                    table[index]["color"] = _decode_color(message, conn.msgtype, source)
+                else:
+                    table[index]["depth"] = _decode_depth(message, source, depth_scale)
+                while upcoming is not None and "color" in upcoming and "depth" in upcoming:
+                    yield _finish(upcoming, number)
+                    number += 1
+                    upcoming = next(order, None)
+            if upcoming is not None:
+                raise InputError(f"{upcoming['name']}: its {'depth' if 'color' in upcoming else 'colour'} message "
+                                 "is missing from the bag")
+        finally:
+            bag.close()
+
+    def _finish(view, number):
         color, depth = view["color"], view["depth"]
         if number == 0:
             check_depth_scale(depth, view["name"], depth_scale)
@@ -331,6 +351,6 @@ def _read(reader, path, options, color_topic, depth_topic, color_info_topic, dep
             raise InputError(f"{path} {depth_topic}: depth {depth.shape[1]}x{depth.shape[0]} but colour "
                              f"{color.shape[1]}x{color.shape[0]} with the same CameraInfo")
         set_images(view, color=color, depth=depth, K=K_depth)
-    for view in views:
-        view.pop("pair")
-    return stack_views(views, source=f"{path} {pose_topic}", scene_id=path.stem, options=options)
+        return view
+
+    return frame_stream(views, loaded(), source=f"{path} {pose_topic}", scene_id=path.stem)

@@ -21,19 +21,19 @@ import numpy as np
 
 from odinseg.data.formats import register
 from odinseg.data.formats.common import (
+    FrameStream,
     ReadOptions,
     check_depth_scale,
     check_rigid,
     depth_intrinsics,
+    frame_stream,
     natural_key,
     read_color,
     read_depth_png,
     read_json,
     set_images,
-    stack_views,
     views_to_load,
 )
-from odinseg.data.scene import Scene
 from odinseg.errors import InputError
 
 DEFAULT_DEPTH_SCALE = 1000.0
@@ -50,7 +50,7 @@ def detect(path: Path) -> bool:
 
 @register("scannetpp", detect=detect,
           description="ScanNet++ iPhone (folder with iphone/pose_intrinsic_imu.json, rgb/, depth/)")
-def read(path: Path, options: ReadOptions) -> Scene:
+def read(path: Path, options: ReadOptions) -> FrameStream:
     folder = _iphone(path)
     for sub in ("rgb", "depth"):
         if not (folder / sub).is_dir():
@@ -74,17 +74,19 @@ def read(path: Path, options: ReadOptions) -> Scene:
             raise InputError(f"{source}: aligned_pose must be 4x4 and intrinsic 3x3 numbers") from None
         views.append({"pose": check_rigid(pose, source), "frame_id": int(name.rsplit("_", 1)[-1]),
                       "name": str(folder / "rgb" / f"{name}.jpg"), "K_color": K})
-    for number, view in enumerate(views_to_load(views, options)):
-        color = read_color(Path(view["name"]))
-        depth_file = folder / "depth" / f"{Path(view['name']).stem}.png"
-        depth = read_depth_png(depth_file, depth_scale)
-        if number == 0:
-            check_depth_scale(depth, depth_file, depth_scale)
-        K = options.intrinsics_matrix() if options.intrinsics is not None else view["K_color"]
-        set_images(view, color=color, depth=depth, K=depth_intrinsics(
-            K, color.shape[:2], depth.shape, depth_source=depth_file,
-            option="pose_intrinsic_imu.json holds the RGB camera's intrinsics only"))
-    for view in views:
-        view.pop("K_color")
-    return stack_views(views, source=folder / POSES_FILE, scene_id=path.name if folder != path else path.parent.name,
-                       options=options)
+
+    def loaded():
+        for number, view in enumerate(views_to_load(views, options)):
+            color = read_color(Path(view["name"]))
+            depth_file = folder / "depth" / f"{Path(view['name']).stem}.png"
+            depth = read_depth_png(depth_file, depth_scale)
+            if number == 0:
+                check_depth_scale(depth, depth_file, depth_scale)
+            K = options.intrinsics_matrix() if options.intrinsics is not None else view["K_color"]
+            set_images(view, color=color, depth=depth, K=depth_intrinsics(
+                K, color.shape[:2], depth.shape, depth_source=depth_file,
+                option="pose_intrinsic_imu.json holds the RGB camera's intrinsics only"))
+            yield view
+
+    return frame_stream(views, loaded(), source=folder / POSES_FILE,
+                        scene_id=path.name if folder != path else path.parent.name)

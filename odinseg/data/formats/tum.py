@@ -27,15 +27,15 @@ import numpy as np
 
 from odinseg.data.formats import register
 from odinseg.data.formats.common import (
+    FrameStream,
     ReadOptions,
     check_depth_scale,
+    frame_stream,
     read_color,
     read_depth_png,
     set_images,
-    stack_views,
     views_to_load,
 )
-from odinseg.data.scene import Scene
 from odinseg.errors import InputError
 from odinseg.geometry.cameras import pose_from_translation_quaternion, quaternion_to_matrix, slerp
 
@@ -131,7 +131,7 @@ def freiburg_intrinsics(path: Path, options: ReadOptions) -> np.ndarray:
 
 
 @register("tum", detect=detect, description="TUM RGB-D (folder with rgb.txt depth.txt groundtruth.txt)")
-def read(path: Path, options: ReadOptions) -> Scene:
+def read(path: Path, options: ReadOptions) -> FrameStream:
     K = freiburg_intrinsics(path, options)
     depth_scale = options.scale(DEFAULT_DEPTH_SCALE)
     colors = read_list(path / "rgb.txt", 2)
@@ -167,12 +167,14 @@ def read(path: Path, options: ReadOptions) -> Scene:
                       "ground-truth trajectory; dropped", stacklevel=3)
     views = [{"pose": poses[k], "frame_id": k, "name": str(path / colors[i][1]), "depth_file": depths[j][1]}
              for k, (i, j) in enumerate(pairs) if have_pose[k]][:: options.frame_stride]
-    for number, view in enumerate(views_to_load(views, options)):
-        depth_file = path / view.pop("depth_file")
-        depth = read_depth_png(depth_file, depth_scale)
-        if number == 0:
-            check_depth_scale(depth, depth_file, depth_scale)
-        set_images(view, color=read_color(Path(view["name"])), depth=depth, K=K)
-    for view in views:
-        view.pop("depth_file", None)
-    return stack_views(views, source=path, scene_id=path.name, options=options)
+
+    def loaded():
+        for number, view in enumerate(views_to_load(views, options)):
+            depth_file = path / view["depth_file"]
+            depth = read_depth_png(depth_file, depth_scale)
+            if number == 0:
+                check_depth_scale(depth, depth_file, depth_scale)
+            set_images(view, color=read_color(Path(view["name"])), depth=depth, K=K)
+            yield view
+
+    return frame_stream(views, loaded(), source=path, scene_id=path.name)
