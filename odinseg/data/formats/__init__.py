@@ -41,7 +41,7 @@ class Format:
 FORMATS: dict[str, Format] = {}
 # Modules whose import registers their format, in detection order (most specific first).
 _MODULES = ("scannet", "sens", "plain", "nerfstudio", "tum", "replica", "arkitscenes", "scannetpp", "record3d",
-            "rosbag")
+            "rosbag", "redwood")
 _loaded = False
 
 
@@ -146,7 +146,7 @@ def read_color_frames(path: str | Path, *, frame_stride: int = 1, max_frames: in
             raise InputError(f"{path / 'rgb.txt'}: lists no frames")
         files = [path / row[1] for row in sorted(rows, key=lambda row: float(row[0]))]
     elif path.is_dir() and (path / "color").is_dir() and not (path / "color").is_symlink() \
-            and detect_format_or_none(path) in (None, "plain"):
+            and detect_format_or_none(path) in (None, "plain", "redwood"):
         files = sorted((p for p in (path / "color").iterdir() if p.suffix.lower() in COLOR_SUFFIXES),
                        key=lambda p: natural_key(p.stem))
         if not files:
