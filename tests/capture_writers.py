@@ -283,6 +283,27 @@ def write_plain(room: Room, folder: Path, *, depth_scale: float = 1000.0) -> Pat
     return folder
 
 
+def write_redwood(room: Room, folder: Path, *, intrinsic_json: bool = True,
+                  trajectory: str = "trajectory.log") -> Path:
+    """Open3D's / Redwood's layout as Open3D writes it: color/%05d.png, depth/%05d.png (uint16
+    mm), a .log trajectory (per frame a line "i i i+1", then the 4x4 camera-to-world row by
+    row; Open3D's WritePinholeCameraTrajectoryToLOG writes the inverse of its extrinsic) and
+    camera_intrinsic.json as o3d.io.write_pinhole_camera_intrinsic does (Eigen's column-major
+    order of intrinsic_matrix)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    entries = []
+    for i in range(room.num_views):
+        write_png(folder / "color" / f"{i:05d}.png", room.rgb[i])
+        write_png(folder / "depth" / f"{i:05d}.png", depth_units(room.depth[i], 1000.0))
+        entries.append(f"{i} {i} {i + 1}\n" + "\n".join(" ".join(f"{x:.17g}" for x in row) for row in room.poses[i]))
+    (folder / trajectory).write_text("\n".join(entries) + "\n")
+    if intrinsic_json:
+        height, width = room.depth.shape[1:]
+        (folder / "camera_intrinsic.json").write_text(json.dumps(
+            {"width": width, "height": height, "intrinsic_matrix": room.K.T.reshape(-1).tolist()}))
+    return folder
+
+
 def room_colour(points: np.ndarray) -> np.ndarray:
     """A smooth colour pattern over world points [...,3] of the box room."""
     return np.stack([60 + 40 * points[..., 0], 40 + 50 * points[..., 1], 50 + 60 * points[..., 2]], -1)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from odinseg.data import read_scene
-from odinseg.data.formats import detect_format
+from odinseg.data.formats import detect_format, iter_frames
 from odinseg.errors import InputError
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -373,6 +373,98 @@ def test_rosbag_bad_input(tmp_path, room):
         read_scene(empty, color_topic="/nope")
 
 
+def test_redwood_round_trip(tmp_path, room):
+    path = cw.write_redwood(room, tmp_path / "living")
+    assert detect_format(path) == "redwood"
+    scene = read_scene(path)
+    cw.assert_matches_room(scene, room)
+    assert scene.frame_names == ["00000", "00001", "00002"] and scene.frame_ids == [0, 1, 2]
+    # no camera_intrinsic.json: Open3D's PrimeSenseDefault (a warning says so; it is for
+    # 640x480, so a 32x24 capture is refused; test_real_frames reads it at 640x480)
+    (path / "camera_intrinsic.json").unlink()
+    with pytest.warns(UserWarning, match="PrimeSenseDefault"), \
+            pytest.raises(InputError, match=r"00000.png: 32x24 but the intrinsics are for 640x480; pass --intrinsics"):
+        read_scene(path)
+    K = room.K
+    cw.assert_matches_room(read_scene(path, intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2])), room)
+
+
+def test_redwood_trajectory_choice_and_bad_input(tmp_path, room):
+    path = cw.write_redwood(room, tmp_path / "two", trajectory="odometry.log")
+    cw.assert_matches_room(read_scene(path), room)  # the one .log there
+    (path / "other.log").write_text((path / "odometry.log").read_text())
+    with pytest.raises(InputError, match=r"two: several trajectories \(odometry.log, other.log\).*trajectory=NAME.log"):
+        read_scene(path)
+    cw.assert_matches_room(read_scene(path, trajectory="odometry.log"), room)
+    lines = (path / "odometry.log").read_text().splitlines()
+    (path / "other.log").write_text("\n".join(lines[:-1]) + "\n")
+    with pytest.raises(InputError, match=r"other.log: expected entries of 5 lines"):
+        read_scene(path, trajectory="other.log")
+    (path / "other.log").write_text("\n".join(lines[:5]) + "\n")  # frame 0 only: 1 and 2 skipped
+    with pytest.warns(UserWarning, match=r"other.log: no pose for 2 of 3 frames"):
+        cw.assert_matches_room(read_scene(path, trajectory="other.log"), room, views=[0])
+    (path / "depth" / "00001.png").unlink()
+    with pytest.raises(InputError, match=r"00001.png: no depth/00001.png"):
+        read_scene(path, trajectory="odometry.log")
+
+
+def _room_scene(room):
+    import torch
+
+    from odinseg.data import Scene
+
+    return Scene(rgb=torch.from_numpy(room.rgb).permute(0, 3, 1, 2), depth=torch.from_numpy(room.depth).float(),
+                 intrinsics=torch.from_numpy(np.broadcast_to(room.K, (room.num_views, 3, 3)).copy()).float(),
+                 cam_to_world=torch.from_numpy(room.poses).float(), scene_id="scene0000_00")
+
+
+def _written(name: str, room, folder: Path) -> tuple[Path, dict]:
+    """A capture of ``room`` in format ``name``, and the read options it needs."""
+    from odinseg.data import write_scannet_scene, write_sens
+
+    K = room.K
+    if name == "scannet":
+        return write_scannet_scene(_room_scene(room), folder / "scene0000_00") or folder / "scene0000_00", {}
+    if name == "sens":
+        write_sens(_room_scene(room), folder / "scan.sens")
+        return folder / "scan.sens", {}
+    if name == "tum":
+        return cw.tum_capture(room, folder / "rgbd_dataset_freiburg1_x"), {
+            "intrinsics": (K[0, 0], K[1, 1], K[0, 2], K[1, 2])}
+    if name == "redwood":
+        return cw.write_redwood(room, folder / "redwood"), {}
+    if name == "record3d":
+        pytest.importorskip("lzfse")
+    if name == "rosbag":
+        pytest.importorskip("rosbags")
+    return FIXTURES / FIXTURE_PATHS[name], {}
+
+
+@pytest.mark.parametrize("name", ["scannet", "sens", "plain", "nerfstudio", "tum", "replica", "arkitscenes",
+                                  "scannetpp", "record3d", "rosbag", "redwood"])
+def test_lazy_frames_equal_the_eager_reader(tmp_path, room, name):
+    """iter_frames yields, one at a time, exactly the views read_scene stacks (every format,
+    with a stride and a frame limit where the capture has frames to spare)."""
+    path, options = _written(name, room, tmp_path)
+    assert detect_format(path) == name
+    for extra in ({}, {"frame_stride": 2}, {"max_frames": 1}):
+        scene = read_scene(path, **options, **extra)
+        stream = iter_frames(path, **options, **extra)
+        assert stream.hw == (scene.height, scene.width) and stream.scene_id == scene.scene_id
+        np.testing.assert_array_equal(np.float32(stream.intrinsics), scene.intrinsics[0].numpy())
+        frames = list(stream)
+        assert len(frames) == scene.num_views
+        for v, frame in enumerate(frames):
+            np.testing.assert_array_equal(frame.rgb, scene.rgb[v].permute(1, 2, 0).numpy())
+            np.testing.assert_array_equal(frame.depth, scene.depth[v].numpy())
+            np.testing.assert_array_equal(np.float32(frame.intrinsics), scene.intrinsics[v].numpy())
+            np.testing.assert_array_equal(np.float32(frame.cam_to_world), scene.cam_to_world[v].numpy())
+            assert frame.frame_id == scene.frame_ids[v]
+            assert frame.frame_name == (None if scene.frame_names is None else scene.frame_names[v])
+        with pytest.raises(InputError, match="read once"):
+            next(iter(stream))
+
+
 # ------------------------------------------------------------------ committed fixtures
 
 FIXTURES = Path(__file__).parent / "fixtures" / "captures"
@@ -427,7 +519,7 @@ def test_registry_and_unknown_inputs(tmp_path):
     from odinseg.data.formats import formats
 
     assert list(formats()) == ["scannet", "sens", "plain", "nerfstudio", "tum", "replica", "arkitscenes",
-                               "scannetpp", "record3d", "rosbag"]
+                               "scannetpp", "record3d", "rosbag", "redwood"]
     (tmp_path / "notes.txt").write_text("x")
     with pytest.raises(InputError, match=r"notes.txt: not a recognised capture \(ScanNet layout"):
         detect_format(tmp_path / "notes.txt")
