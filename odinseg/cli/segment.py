@@ -116,14 +116,34 @@ def deployment_config(args: argparse.Namespace):
                         panoptic_min_score=args.min_score)
 
 
-def segment_3d(args: argparse.Namespace, segmenter, scene):
-    """(result, extra summary lines) of the 3D path: segment_scene, or the streaming map."""
-    if not args.stream:
-        return segmenter.segment_scene(scene, progress=True), []
-    from odinseg.inference.streaming import stream_scene, summarize_stream
+def segment_stream(args: argparse.Namespace, source: Path, options: dict, staging: Path) -> list[str]:
+    """``--stream``: frames go from the reader (:func:`odinseg.data.formats.iter_frames`) into
+    the streaming map one at a time, so the capture is never held whole; the map stays in the
+    input's frame (a floor estimate needs the whole scene)."""
+    from odinseg.data.formats import iter_frames
+    from odinseg.errors import InputError
+    from odinseg.inference.outputs import write_scene_outputs
+    from odinseg.inference.streaming import stream_frames, summarize_stream
 
-    result, stream = stream_scene(scene, segmenter, progress=True)
-    return result.filter(args.score_threshold), [summarize_stream(stream)]
+    if args.align_up:
+        raise InputError("--align-up: not with --stream (the floor is estimated on the whole scene; "
+                         "the streaming map stays in the input's frame)")
+    frames = iter_frames(source, load_mesh=False, **options)
+    config = deployment_config(args)
+    segmenter = load_segmenter(args, score_threshold=args.score_threshold)
+    print(segmenter.describe_model_size(*frames.hw))
+    result, stream = stream_frames(frames, segmenter, scene_id=frames.scene_id, progress=True)
+    result = result.filter(args.score_threshold)
+    write_scene_outputs(result, None, staging, min_score=args.min_score, max_overlays=args.max_overlays,
+                        submission=True, config=config)
+    lines = [*summarize_scene(result, args.min_score), summarize_stream(stream),
+             "targets: the streaming map's 2 cm sensor point cloud"]
+    if args.rerun is not None:
+        from odinseg.inference.rerun_export import write_rerun
+
+        deployed = result.deployable(min_points=config.min_points, non_overlapping=config.non_overlapping)
+        lines.append(f"rerun: {write_rerun(deployed, args.rerun, min_score=args.min_score)}")
+    return lines
 
 
 def reader_arguments(args: argparse.Namespace) -> dict:
@@ -338,6 +358,8 @@ def run(args: argparse.Namespace) -> int:
             segmenter = load_segmenter(args, score_threshold=args.score_threshold)
             print(segmenter.describe_model_size(*images[0][1].shape[:2]))
             lines = _segment_frames_2d(segmenter, images, staging, args.min_score)
+        elif args.stream:
+            lines = segment_stream(args, source, options, staging)
         else:
             scene, alignment = read_input_scene(args, source, options, load_mesh=not args.no_mesh)
             if alignment is not None:
@@ -345,11 +367,10 @@ def run(args: argparse.Namespace) -> int:
             config = deployment_config(args)
             segmenter = load_segmenter(args, score_threshold=args.score_threshold)
             print(segmenter.describe_model_size(scene.height, scene.width))
-            result, extra = segment_3d(args, segmenter, scene)
+            result = segmenter.segment_scene(scene, progress=True)
             write_scene_outputs(result, scene.rgb, staging, min_score=args.min_score,
                                 max_overlays=args.max_overlays, submission=bool(scene.scene_id), config=config)
-            lines = [*summarize_scene(result, args.min_score), *extra,
-                     describe_targets(scene, source, kind, args.no_mesh)]
+            lines = [*summarize_scene(result, args.min_score), describe_targets(scene, source, kind, args.no_mesh)]
             if args.rerun is not None:
                 from odinseg.inference.rerun_export import write_rerun
 

@@ -17,6 +17,7 @@ _EXPORTS = {
     "SceneInstances": "odinseg.inference.results", "ImageInstances": "odinseg.inference.results",
     "StreamingSegmenter": "odinseg.inference.streaming", "StreamingConfig": "odinseg.inference.streaming",
     "stream_scene": "odinseg.inference.streaming",
+    "stream_frames": "odinseg.inference.streaming",
     "OutputConfig": "odinseg.inference.outputs", "write_scene_outputs": "odinseg.inference.outputs",
     "write_image_outputs": "odinseg.inference.outputs", "write_viewer": "odinseg.inference.viewer",
 }

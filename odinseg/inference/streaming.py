@@ -42,8 +42,11 @@ from __future__ import annotations
 
 import dataclasses
 from collections import Counter, deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 
 from odinseg.data.scene import Scene
@@ -53,6 +56,9 @@ from odinseg.geometry.sensor_cloud import view_voxel_sums
 from odinseg.inference.api import Segmenter
 from odinseg.inference.keyframes import KeyframeConfig, KeyframeSelector, pack_keys, pose_distance
 from odinseg.inference.results import SceneInstances
+
+if TYPE_CHECKING:
+    from odinseg.data.formats import Frame
 
 KEYFRAME = "keyframe"
 FRAME = "frame"
@@ -376,19 +382,35 @@ class StreamingSegmenter:
         return sum(t.numel() * t.element_size() for t in tensors)
 
 
-def stream_scene(scene: Scene, segmenter: Segmenter | None = None, config: StreamingConfig | None = None,
-                 *, progress: bool = False) -> tuple[SceneInstances, StreamingSegmenter]:
-    """Feed a scene's views to a :class:`StreamingSegmenter` in order (its ``frame_ids``) and
-    return (the final map's instances, the stream). For long scans: memory follows the
-    scanned area, not the number of views."""
+def stream_frames(frames: Iterable[Frame], segmenter: Segmenter | None = None,
+                  config: StreamingConfig | None = None, *, scene_id: str = "stream",
+                  progress: bool = False) -> tuple[SceneInstances, StreamingSegmenter]:
+    """Feed ``frames`` to a :class:`StreamingSegmenter` as they come and return (the final
+    map's instances, the stream). frames: any iterable of :class:`odinseg.data.formats.Frame`
+    (``rgb [H,W,3]`` uint8, ``depth [H,W]`` metres, ``intrinsics [3,3]``, ``cam_to_world
+    [4,4]``, ``frame_id``), e.g. :func:`odinseg.data.formats.iter_frames` of a capture or a
+    camera's live generator. Nothing here keeps a frame: memory follows the scanned area
+    (the stream's own state), not the number of frames."""
     from tqdm import tqdm
 
-    stream = StreamingSegmenter(segmenter, config, scene_id=scene.scene_id or "stream")
-    frame_ids = scene.frame_ids or list(range(scene.num_views))
-    for v in tqdm(range(scene.num_views), desc="streaming", unit="frame", disable=not progress):
-        stream.add_frame(scene.rgb[v], scene.depth[v], scene.intrinsics[v], scene.cam_to_world[v],
-                         frame_id=frame_ids[v])
+    stream = StreamingSegmenter(segmenter, config, scene_id=scene_id)
+    for frame in tqdm(frames, desc="streaming", unit="frame", disable=not progress):
+        stream.add_frame(np.ascontiguousarray(frame.rgb.transpose(2, 0, 1)), frame.depth, frame.intrinsics,
+                         frame.cam_to_world, frame_id=frame.frame_id)
     return stream.instances(), stream
+
+
+def stream_scene(scene: Scene, segmenter: Segmenter | None = None, config: StreamingConfig | None = None,
+                 *, progress: bool = False) -> tuple[SceneInstances, StreamingSegmenter]:
+    """:func:`stream_frames` over a scene's views in order (its ``frame_ids``). For a capture
+    on disk, ``stream_frames(iter_frames(path))`` never holds the whole scan."""
+    from odinseg.data.formats import Frame
+
+    frame_ids = scene.frame_ids or list(range(scene.num_views))
+    frames = (Frame(rgb=scene.rgb[v].permute(1, 2, 0).numpy(), depth=scene.depth[v].numpy(),
+                    intrinsics=scene.intrinsics[v].numpy(), cam_to_world=scene.cam_to_world[v].numpy(),
+                    frame_id=frame_ids[v]) for v in range(scene.num_views))
+    return stream_frames(frames, segmenter, config, scene_id=scene.scene_id or "stream", progress=progress)
 
 
 def summarize_stream(stream: StreamingSegmenter) -> str:
@@ -399,5 +421,5 @@ def summarize_stream(stream: StreamingSegmenter) -> str:
             f"{int(stream._ids.shape[0])} map instances; skipped: {skipped}")
 
 
-__all__ = ["StreamingSegmenter", "StreamingConfig", "KeyframeConfig", "match_instances", "stream_scene",
-           "summarize_stream", "SKIP_REASONS"]
+__all__ = ["StreamingSegmenter", "StreamingConfig", "KeyframeConfig", "match_instances", "stream_frames",
+           "stream_scene", "summarize_stream", "SKIP_REASONS"]
