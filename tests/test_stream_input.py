@@ -1,0 +1,72 @@
+"""Live input: a capture streams frame by frame from a generator that never materialises the
+scan, through ``stream_frames`` into the streaming map, in memory bounded by the mapped area
+(an analytic room walked round 125 times, an oracle segmenter; tests/_stream_fixtures.py)."""
+
+from __future__ import annotations
+
+import gc
+import sys
+import tracemalloc
+import weakref
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from odinseg.data.formats import Frame
+from odinseg.inference.streaming import StreamingConfig, stream_frames
+
+sys.path.insert(0, str(Path(__file__).parent))
+import _stream_fixtures as room  # noqa: E402
+
+HW = (24, 32)
+NUM_FRAMES = 5000
+CHECKPOINT = 500
+
+
+def live_frames(num_frames: int, alive: list | None = None, on_frame=None):
+    """Frames made on the fly (rendered depth, random colour), never kept: ``alive`` collects
+    weak references to the depth arrays of every 10th frame, ``on_frame(i)`` runs before frame
+    i is made."""
+    K = room.intrinsics(HW)
+    rng = np.random.default_rng(0)
+    for i, pose in enumerate(room.trajectory(num_frames)):
+        if on_frame is not None:
+            on_frame(i)
+        frame = Frame(rgb=rng.integers(0, 256, (*HW, 3), dtype=np.uint8),
+                      depth=room.render(pose, HW).astype(np.float32), intrinsics=K, cam_to_world=pose, frame_id=i)
+        if alive is not None and i % 10 == 0:
+            alive.append(weakref.ref(frame.depth))
+        yield frame
+
+
+@pytest.mark.slow
+def test_5000_frames_stream_in_bounded_memory():
+    config = StreamingConfig(window=6, update_every=2)
+    alive: list[weakref.ref] = []  # only weak references: the test itself holds no frame
+    traced: dict[str, int] = {}
+
+    def on_frame(i):
+        if i == CHECKPOINT:
+            tracemalloc.start()
+            traced["start"] = tracemalloc.get_traced_memory()[0]
+
+    try:
+        segmenter = room.OracleSegmenter()
+        result, stream = stream_frames(live_frames(NUM_FRAMES, alive, on_frame), segmenter, config)
+        gc.collect()
+        traced["end"] = tracemalloc.get_traced_memory()[0]
+    finally:
+        tracemalloc.stop()
+    assert stream.num_frames == NUM_FRAMES and len(alive) == NUM_FRAMES // 10
+    # no list of frames anywhere: at most the window's keyframes still hold their depth
+    assert sum(ref() is not None for ref in alive) <= config.window
+    # numpy and Python memory allocated after frame 500 and still held (the test's weak
+    # references included): holding the frames would be 4500 x 5.4 kB = 24 MB
+    assert traced["end"] - traced["start"] < 256_000
+    # the map's tensors: the same after 5000 frames as after the first 500 (the room is covered
+    # in the first loop; later frames make no keyframe)
+    _, early = stream_frames(live_frames(CHECKPOINT), room.OracleSegmenter(), config)
+    assert (len(stream.map), stream.num_keyframes, stream.state_bytes()) == \
+        (len(early.map), early.num_keyframes, early.state_bytes())
+    assert result.num_instances == len(room.OBJECTS)
