@@ -70,3 +70,33 @@ def test_5000_frames_stream_in_bounded_memory():
     assert (len(stream.map), stream.num_keyframes, stream.state_bytes()) == \
         (len(early.map), early.num_keyframes, early.state_bytes())
     assert result.num_instances == len(room.OBJECTS)
+
+
+def test_segment_stream_never_stacks_the_capture(tmp_path, monkeypatch, capsys):
+    """``segment --stream`` takes the reader's frames one at a time: stacking a Scene is
+    made to fail, and the run still completes on the five real 640x480 frames."""
+    import json
+    import warnings
+
+    import odinseg.data.formats.common as common
+    from odinseg.cli import main
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("--stream stacked the whole capture")
+
+    monkeypatch.setattr(common, "stack_views", refuse)
+    capture = Path(__file__).parent / "fixtures" / "captures" / "open3d_redwood_livingroom1"
+    shipped = Path(__file__).parents[1] / "odinseg" / "resources" / "odin_tiny_synthetic"
+    out = tmp_path / "out"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the PrimeSenseDefault note
+        assert main(["segment", str(capture), "--stream", "--checkpoint", str(shipped), "--out", str(out)]) == 0
+        printed = capsys.readouterr().out
+        assert "from 640x480" in printed and "5 frames accepted" in printed
+        predictions = json.loads((out / "predictions.json").read_text())
+        assert predictions["num_instances"] > 0
+        assert main(["segment", str(capture), "--stream", "--align-up", "--checkpoint", str(shipped),
+                     "--out", str(tmp_path / "aligned")]) == 2
+    error = capsys.readouterr().err.strip()
+    assert error.startswith("odinseg segment: error: --align-up: not with --stream") and "\n" not in error
+    assert not (tmp_path / "aligned").exists()
