@@ -84,7 +84,7 @@ def test_segment_stream_never_stacks_the_capture(tmp_path, monkeypatch, capsys):
     def refuse(*args, **kwargs):
         raise AssertionError("--stream stacked the whole capture")
 
-    monkeypatch.setattr(common, "stack_views", refuse)
+    monkeypatch.setattr(common, "stack_frames", refuse)
     capture = Path(__file__).parent / "fixtures" / "captures" / "open3d_redwood_livingroom1"
     shipped = Path(__file__).parents[1] / "odinseg" / "resources" / "odin_tiny_synthetic"
     out = tmp_path / "out"

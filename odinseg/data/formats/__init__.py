@@ -120,9 +120,9 @@ def read_scene(path: str | Path, **options) -> Scene:
     keywords (e.g. a bag's topics) go in ``options`` too; one the format does not take raises
     InputError.
     """
-    from odinseg.data.formats.common import stack_views
+    from odinseg.data.formats.common import stack_frames
 
-    return stack_views(iter_frames(path, **options))
+    return stack_frames(iter_frames(path, **options))
 
 
 def read_color_frames(path: str | Path, *, frame_stride: int = 1, max_frames: int | None = None,

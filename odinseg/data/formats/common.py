@@ -1,4 +1,5 @@
-"""What every capture reader shares: the options, image reading, and stacking views.
+"""What every capture reader shares: the options, image reading, the lazy frame stream
+(:class:`Frame`, :class:`FrameStream`) and stacking it into a Scene.
 
 Every colour and depth file a reader opens goes through :func:`read_color` and
 :func:`read_depth_png` / :func:`read_depth_file`, so image decoding lives in one place.
@@ -115,13 +116,6 @@ def check_depth_scale(depth_m: np.ndarray, path: str | Path, depth_scale: float 
                          "pass the depth file's units per metre with --depth-scale (1000 for millimetres)")
 
 
-def check_scene_depth(scene: Scene, source: str | Path) -> None:
-    """A 3D input must have some depth reading."""
-    if not bool((scene.depth > 0).any()):
-        raise InputError(f"{source}: no valid depth reading in any of its {scene.num_views} frames (all 0); "
-                         "3D mode needs depth (check the depth files and --depth-scale)")
-
-
 def check_rigid(pose: np.ndarray, source: str) -> np.ndarray:
     """pose [4,4] must be a finite rigid transform (or all non-finite: lost tracking)."""
     from odinseg.data.scannet import check_rigid_pose
@@ -195,7 +189,7 @@ class FrameStream:
 
     ``intrinsics`` [3,3] and ``hw`` (H, W) are the first frame's, read when the stream is
     made (so a bad capture fails before anything runs); every frame is brought to ``hw``
-    (depth nearest, K with it, as :func:`stack_views` does). Iterate once for :class:`Frame`
+    (depth nearest, K with it). Iterate once for :class:`Frame`
     objects; only the frame being yielded is held. Iterating to the end checks that some frame
     had a depth reading. ``scene_id`` names the scene; ``point_fields()`` gives the target
     points a format stores beside its frames (the ScanNet layout's mesh; {} otherwise).
@@ -263,11 +257,11 @@ def frame_stream(views: list[dict], loaded: Iterator[dict], *, source: str | Pat
     return FrameStream(loaded, source=source, scene_id=scene_id, point_fields=point_fields)
 
 
-def stack_views(stream: FrameStream, **scene_fields) -> Scene:
-    """Every frame of ``stream`` -> one Scene at the first frame's depth resolution (its
-    ``point_fields()`` and ``scene_fields`` added)."""
+def stack_frames(stream: FrameStream) -> Scene:
+    """Every frame of ``stream`` -> one Scene at the first frame's depth resolution, with the
+    stream's ``point_fields()``."""
     frames = list(stream)
-    scene = Scene(
+    return Scene(
         rgb=torch.from_numpy(np.stack([frame.rgb for frame in frames])).permute(0, 3, 1, 2).contiguous(),
         depth=torch.from_numpy(np.stack([frame.depth for frame in frames]).astype(np.float32, copy=False)),
         intrinsics=torch.from_numpy(np.stack([frame.intrinsics for frame in frames]).astype(np.float32)),
@@ -277,9 +271,7 @@ def stack_views(stream: FrameStream, **scene_fields) -> Scene:
                      if all(frame.frame_name is not None for frame in frames) else None),
         scene_id=stream.scene_id,
         **stream.point_fields(),
-        **scene_fields,
     )
-    return scene
 
 
 def read_json(path: Path) -> dict:
