@@ -1,6 +1,7 @@
 """Live input: a capture streams frame by frame from a generator that never materialises the
 scan, through ``stream_frames`` into the streaming map, in memory bounded by the mapped area
-(an analytic room walked round 125 times, an oracle segmenter; tests/_stream_fixtures.py)."""
+(an analytic room walked round 125 times, an oracle segmenter; tests/_stream_fixtures.py);
+``segment --stream`` reads a capture the same way."""
 
 from __future__ import annotations
 
@@ -22,19 +23,26 @@ import _stream_fixtures as room  # noqa: E402
 HW = (24, 32)
 NUM_FRAMES = 5000
 CHECKPOINT = 500
+FRAMES_PER_LOOP = 40
 
 
 def live_frames(num_frames: int, alive: list | None = None, on_frame=None):
-    """Frames made on the fly (rendered depth, random colour), never kept: ``alive`` collects
-    weak references to the depth arrays of every 10th frame, ``on_frame(i)`` runs before frame
-    i is made."""
+    """Frames made on the fly and never kept: the camera walks the room's 40-pose loop again
+    and again (each loop position's depth rendered once, then copied into each new frame) with
+    fresh random colour; ``alive`` collects weak references to the depth arrays of every 10th
+    frame, ``on_frame(i)`` runs before frame i is made."""
     K = room.intrinsics(HW)
     rng = np.random.default_rng(0)
-    for i, pose in enumerate(room.trajectory(num_frames)):
+    loop = room.trajectory(FRAMES_PER_LOOP, FRAMES_PER_LOOP)
+    rendered: dict[int, np.ndarray] = {}
+    for i in range(num_frames):
         if on_frame is not None:
             on_frame(i)
-        frame = Frame(rgb=rng.integers(0, 256, (*HW, 3), dtype=np.uint8),
-                      depth=room.render(pose, HW).astype(np.float32), intrinsics=K, cam_to_world=pose, frame_id=i)
+        position = i % FRAMES_PER_LOOP
+        if position not in rendered:
+            rendered[position] = room.render(loop[position], HW).astype(np.float32)
+        frame = Frame(rgb=rng.integers(0, 256, (*HW, 3), dtype=np.uint8), depth=rendered[position].copy(),
+                      intrinsics=K, cam_to_world=loop[position], frame_id=i)
         if alive is not None and i % 10 == 0:
             alive.append(weakref.ref(frame.depth))
         yield frame
