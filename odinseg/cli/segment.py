@@ -68,10 +68,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reader-option", action="append", default=[], metavar="KEY=VALUE",
                         help="a capture format's own option, repeatable (e.g. pose_topic=/slam/pose for "
                              "bags, min_confidence=1 for Record3D); VALUE is JSON or a string")
-    parser.add_argument("--align-up", action="store_true",
-                        help="rotate the scene so that the estimated floor normal is +z and the floor "
-                             "is at z = 0 (what ScanNet-trained weights assume); the estimate is "
-                             "printed either way")
+    parser.add_argument("--align-up", action=argparse.BooleanOptionalAction, default=None,
+                        help="run the model with the estimated floor normal as +z and the floor at z = 0 "
+                             "(what ScanNet-trained weights assume); outputs stay in the input frame. "
+                             "Default: when the floor estimate is confident. --align-up: always (an error "
+                             "without a confident floor); --no-align-up: never, and no floor estimate")
     parser.add_argument("--no-mesh", action="store_true",
                         help="ignore a scene folder's mesh: predict on the 2 cm sensor point cloud")
     parser.add_argument("--score-threshold", type=float, default=0.0,
@@ -117,13 +118,36 @@ def deployment_config(args: argparse.Namespace):
 
 
 def segment_3d(args: argparse.Namespace, segmenter, scene):
-    """(result, extra summary lines) of the 3D path: segment_scene, or the streaming map."""
+    """(result, extra summary lines) of the 3D path: segment_scene, or the streaming map; both
+    in the input frame, with the frame line(s) printed first."""
     if not args.stream:
-        return segmenter.segment_scene(scene, progress=True), []
+        prepared = segmenter.prepare_scene(scene, align_up=args.align_up)
+        for line in describe_frame(prepared.frame):
+            print(line)
+        return segmenter.segment_prepared(prepared, progress=True), []
+    from odinseg.data.gravity import scene_frame
     from odinseg.inference.streaming import stream_scene, summarize_stream
 
-    result, stream = stream_scene(scene, segmenter, progress=True)
-    return result.filter(args.score_threshold), [summarize_stream(stream)]
+    frame = scene_frame(scene, align_up=args.align_up)
+    for line in describe_frame(frame):
+        print(line)
+    model_scene = scene.transformed(frame.transform) if frame.aligned else scene
+    result, stream = stream_scene(model_scene, segmenter, progress=True)
+    return result.filter(args.score_threshold).in_input_frame(frame), [summarize_stream(stream)]
+
+
+def describe_frame(frame) -> list[str]:
+    """What a run prints about the frame it ran in: the floor estimate and whether it was used."""
+    from odinseg.data.gravity import SKIPPED
+
+    lines = [] if frame.floor is None else [frame.floor.describe()]
+    if frame.aligned:
+        lines.append("aligned: the model runs with the floor normal as +z and the floor at z = 0; the outputs "
+                     "are in the input frame (predictions.json: frame)")
+    elif frame.reason != SKIPPED:
+        lines.append(f"floor: no confident estimate ({frame.reason}); the model runs in the input frame as "
+                     "given, which ScanNet-trained weights expect z-up (--no-align-up skips the estimate)")
+    return lines
 
 
 def reader_arguments(args: argparse.Namespace) -> dict:
@@ -283,31 +307,6 @@ def _segment_frames_2d(segmenter, images: list[tuple[str, object]], staging: Pat
     return [f"{len(images)} frames segmented one by one in 2D"]
 
 
-def read_input_scene(args: argparse.Namespace, source: Path, options: dict, *, load_mesh: bool):
-    """(the scene of INPUT, the alignment record for ``--align-up`` or None). Prints the
-    floor estimate (or why there is none); ``--align-up`` without a floor is an error."""
-    from odinseg.data.formats import read_scene
-    from odinseg.data.gravity import align_up, scene_floor
-    from odinseg.errors import InputError
-
-    scene = read_scene(source, load_mesh=load_mesh, **options)
-    try:
-        floor = scene_floor(scene)
-    except InputError as error:
-        if args.align_up:
-            raise InputError(f"--align-up: {error}") from None
-        print(f"floor: not estimated ({error})")
-        return scene, None
-    print(floor.describe())
-    if not args.align_up:
-        return scene, None
-    scene, floor, T = align_up(scene, floor)
-    print("aligned: floor normal -> +z, floor -> z = 0 (transform in alignment.json)")
-    return scene, {"floor_up": floor.up.tolist(), "floor_height": floor.height,
-                   "tilt_deg": floor.tilt_deg, "transform": T.tolist(),
-                   "note": "outputs are in the aligned frame: aligned = transform @ input"}
-
-
 def run(args: argparse.Namespace) -> int:
     from odinseg.checkpoint import resolve_checkpoint
     from odinseg.data.formats import (
@@ -315,9 +314,10 @@ def run(args: argparse.Namespace) -> int:
         detect_format_or_none,
         read_color_frames,
         read_image,
+        read_scene,
     )
     from odinseg.errors import InputError
-    from odinseg.inference.outputs import write_json, write_scene_outputs
+    from odinseg.inference.outputs import write_scene_outputs
 
     check_classes_option(args, resolve_checkpoint(args.checkpoint))  # fails before any reading
     options = reader_arguments(args)
@@ -339,13 +339,16 @@ def run(args: argparse.Namespace) -> int:
             print(segmenter.describe_model_size(*images[0][1].shape[:2]))
             lines = _segment_frames_2d(segmenter, images, staging, args.min_score)
         else:
-            scene, alignment = read_input_scene(args, source, options, load_mesh=not args.no_mesh)
-            if alignment is not None:
-                write_json(staging / "alignment.json", alignment)
+            scene = read_scene(source, load_mesh=not args.no_mesh, **options)
             config = deployment_config(args)
             segmenter = load_segmenter(args, score_threshold=args.score_threshold)
             print(segmenter.describe_model_size(scene.height, scene.width))
-            result, extra = segment_3d(args, segmenter, scene)
+            try:
+                result, extra = segment_3d(args, segmenter, scene)
+            except InputError as error:
+                if str(error).startswith("align_up:"):
+                    raise InputError(f"--align-up{str(error)[len('align_up'):]}") from None
+                raise
             write_scene_outputs(result, scene.rgb, staging, min_score=args.min_score,
                                 max_overlays=args.max_overlays, submission=bool(scene.scene_id), config=config)
             lines = [*summarize_scene(result, args.min_score), *extra,

@@ -30,6 +30,9 @@ FLOOR_MIN_FRACTION = 0.2
 FLOOR_BANDS_M = (0.05, 0.02)
 # Fewer upward-facing points than this: no floor is reported.
 MIN_FLOOR_POINTS = 50
+# A floor plane holding less than this fraction of the sampled points is not trusted enough to
+# turn the scene by default (a sliver of floor at the image edge, a shelf top).
+CONFIDENT_FLOOR_SUPPORT = 0.002
 
 
 @dataclass(frozen=True)
@@ -38,7 +41,7 @@ class FloorEstimate:
 
     up: [3] unit normal pointing away from the floor, into the room; tilt_deg: angle between
     ``up`` and the world's +z; num_points: floor points in the final fit; rms_m: their RMS
-    distance to the plane.
+    distance to the plane; support: ``num_points`` over all the points the estimate was given.
     """
 
     up: np.ndarray
@@ -46,6 +49,12 @@ class FloorEstimate:
     tilt_deg: float
     num_points: int
     rms_m: float
+    support: float = 1.0
+
+    @property
+    def confident(self) -> bool:
+        """Whether the plane holds at least ``CONFIDENT_FLOOR_SUPPORT`` of the points."""
+        return self.support >= CONFIDENT_FLOOR_SUPPORT
 
     def describe(self) -> str:
         x, y, z = (round(float(c), 3) + 0.0 for c in self.up)  # + 0.0: no "-0.000"
@@ -105,7 +114,7 @@ def estimate_floor(points: np.ndarray, normals: np.ndarray, cam_to_world: np.nda
     residual = chosen @ up - height
     tilt = float(np.degrees(np.arccos(np.clip(up[2], -1.0, 1.0))))
     return FloorEstimate(up=up, height=height, tilt_deg=tilt, num_points=int(len(chosen)),
-                         rms_m=float(np.sqrt(np.mean(residual ** 2))))
+                         rms_m=float(np.sqrt(np.mean(residual ** 2))), support=len(chosen) / len(points))
 
 
 def up_alignment(floor: FloorEstimate) -> np.ndarray:

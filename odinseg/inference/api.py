@@ -32,10 +32,11 @@ from odinseg.data.classes import ClassList
 from odinseg.data.scene import Scene, resize_image, resize_intrinsics
 from odinseg.errors import InputError
 from odinseg.geometry.normals import estimate_normals
+from odinseg.data.gravity import SceneFrame
 from odinseg.geometry.sensor_cloud import (
     PIXEL_MATCH_DISTANCE,
     VOXEL_SIZE,
-    pixel_to_point,
+    scan_depth,
     sensor_cloud,
 )
 from odinseg.inference.results import ImageInstances, SceneInstances
@@ -274,33 +275,84 @@ class Segmenter:
                                                 fields.get("colors", scene.colors))
         return dataclasses.replace(scene, **fields) if fields else scene
 
+    def frame_origin(self, cam_to_world: torch.Tensor, points: torch.Tensor | None = None) -> torch.Tensor:
+        """[3] float64: the minimum corner of the camera centres (and points) rounded down to the
+        16 cm lattice (``FRAME_GRID``; every voxel size divides it); zeros for a model that
+        needs the world frame (``ODIN.needs_world_frame``). cam_to_world [V,4,4], points [M,3]."""
+        from odinseg.model.fusion import FRAME_GRID
+
+        c2w = cam_to_world.to(torch.float64)
+        if self.model.needs_world_frame:
+            return torch.zeros(3, dtype=torch.float64, device=c2w.device)
+        corners = [c2w[:, :3, 3].min(0).values]
+        if points is not None:
+            corners.append(points.to(torch.float64).min(0).values)
+        low = torch.stack(corners).min(0).values
+        return torch.floor(low / FRAME_GRID) * FRAME_GRID
+
     def recentre(self, scene: Scene) -> tuple[Scene, torch.Tensor]:
         """(the scene in a local frame, its origin [3] float64 in world coordinates).
 
-        The origin is the minimum corner of the camera centres (and target points) rounded
-        down to the 16 cm lattice (``FRAME_GRID``; every voxel size divides it), subtracted
-        in float64 before the coordinates become float32. Every 3D step after it (sensor
-        cloud, superpoints, the model) works in that frame, so a translation of the input by
-        a multiple of 16 cm gives the same instances however far from the world origin
-        (docs/design.md, "Internal frame"). Models in the official token mode encode world xyz
-        and keep the world frame (origin 0)."""
-        from odinseg.model.fusion import FRAME_GRID
-
+        The origin (:meth:`frame_origin`) is subtracted in float64 before the coordinates
+        become float32. Every 3D step after it (sensor cloud, superpoints, the model) works in
+        that frame, so a translation of the input by a multiple of 16 cm gives the same
+        instances however far from the world origin (docs/design.md, "Internal frame")."""
         c2w = scene.cam_to_world.to(torch.float64)
-        if getattr(self.model.config, "token_mode", None) == "official":
-            origin = torch.zeros(3, dtype=torch.float64, device=c2w.device)
-        else:
-            corners = [c2w[:, :3, 3].min(0).values]
-            if scene.points is not None:
-                corners.append(scene.points.to(torch.float64).min(0).values)
-            low = torch.stack(corners).min(0).values
-            origin = torch.floor(low / FRAME_GRID) * FRAME_GRID
+        origin = self.frame_origin(c2w, scene.points)
         local = c2w.clone()
         local[:, :3, 3] -= origin
         changes = {"cam_to_world": local.to(torch.float32)}
         if scene.points is not None:
             changes["points"] = (scene.points.to(torch.float64) - origin).to(torch.float32)
         return dataclasses.replace(scene, **changes), origin.cpu()
+
+    def prepare_scene(self, scene: Scene, *, align_up: bool | None = False) -> PreparedScene:
+        """The scene ready for the model, from one pass over its depth (every pixel unprojected
+        once, :func:`odinseg.geometry.sensor_cloud.scan_depth`): the targets, the pixel -> point
+        map, the floor estimate and the frame to run in.
+
+        align_up: None = turn the scene so that the floor is at z = 0 with its normal +z when
+        the floor estimate is confident (what ScanNet-trained weights assume); True = always
+        (InputError ``align_up: ...`` without a confident floor); False = the input frame, no
+        estimate. Results come back in the input frame either way.
+        """
+        from odinseg.data.gravity import choose_frame, floor_sample_step
+        from odinseg.geometry.gravity import estimate_floor
+
+        if not isinstance(scene, Scene):
+            raise InputError(f"scene: expected an odinseg.data.Scene, got {type(scene).__name__}")
+        local, origin = self.recentre(scene)
+        step = 0 if align_up is False else floor_sample_step(local.depth)
+        scan = scan_depth(local.depth, local.intrinsics, local.cam_to_world, local.rgb, targets=local.points,
+                          voxel_size=self.config.voxel_size, max_distance=self.config.pixel_match_distance,
+                          sample_step=step)
+        floor, failure = None, ""
+        if step:
+            try:
+                floor = estimate_floor(scan.sample_xyz.numpy(), scan.sample_normals.numpy(),
+                                       local.cam_to_world.double().cpu().numpy(), source=scene.scene_id or "scene")
+                # the estimate was made in the local frame: its height back in the input's
+                floor = dataclasses.replace(floor, height=floor.height + float(np.dot(floor.up, origin.numpy())))
+            except InputError as error:
+                failure = str(error)
+        frame = choose_frame(floor, align_up=align_up, failure=failure)
+        if scene.points is None:
+            local = dataclasses.replace(local, points=scan.points, colors=scan.colors, normals=scan.normals)
+            input_points = (scan.points.to(torch.float64) + origin).to(torch.float32)
+        else:
+            input_points = scene.points.to(torch.float32)
+        if frame.aligned:  # input -> aligned -> re-centred on the aligned frame's lattice origin
+            T = torch.from_numpy(frame.transform)
+            aligned_c2w = T @ scene.cam_to_world.to(torch.float64).cpu()
+            aligned_points = None  # the lattice origin takes given points into account, as recentre does
+            if scene.points is not None:
+                aligned_points = scene.points.to(torch.float64).cpu() @ T[:3, :3].T + T[:3, 3]
+            model_origin = self.frame_origin(aligned_c2w, aligned_points)
+            to_model = T.clone()
+            to_model[:3, 3] += T[:3, :3] @ origin - model_origin  # local -> model frame
+            local = local.transformed(to_model)
+        return PreparedScene(scene=self.prepare_targets(local), points=input_points,
+                             pixel_points=scan.pixel_points, frame=frame)
 
     def _model_views(self, scene: Scene) -> Scene:
         """The views resized for the model (short_edge), target points unchanged."""
@@ -327,22 +379,24 @@ class Segmenter:
         decoded = decode_scene(out, topk=self.config.topk, ignore_classes=self.ignore_classes, device="cpu")
         return decoded.masks, decoded.classes, decoded.scores, decoded.semantic
 
-    def segment_scene(self, scene: Scene, *, progress: bool = False) -> SceneInstances:
-        """3D instances of a posed RGB-D scene on its target points (world coordinates).
+    def segment_scene(self, scene: Scene, *, align_up: bool | None = False,
+                      progress: bool = False) -> SceneInstances:
+        """3D instances of a posed RGB-D scene on its target points, in the scene's own frame.
 
-        Targets: ``scene.points`` (mesh vertices) or the 2 cm sensor cloud. Returns instances
-        sorted by score with per-point semantic labels and the per-frame pixel -> point map
-        (``SceneInstances.frame_masks(v)`` gives view v's 2D masks).
+        Targets: ``scene.points`` (mesh vertices) or the 2 cm sensor cloud. ``align_up``: the
+        frame the model runs in (:meth:`prepare_scene`; ``result.frame`` records it). Returns
+        instances sorted by score with per-point semantic labels and the per-frame pixel ->
+        point map (``SceneInstances.frame_masks(v)`` gives view v's 2D masks).
         """
+        return self.segment_prepared(self.prepare_scene(scene, align_up=align_up), progress=progress)
+
+    def segment_prepared(self, prepared: PreparedScene, *, progress: bool = False) -> SceneInstances:
+        """3D instances of a :meth:`prepare_scene` result (see :meth:`segment_scene`)."""
         from tqdm import tqdm
 
-        if not isinstance(scene, Scene):
-            raise InputError(f"scene: expected an odinseg.data.Scene, got {type(scene).__name__}")
-        scene_points = scene.points
-        scene, origin = self.recentre(scene)
-        targets = self.prepare_targets(scene)
+        targets = prepared.scene
         model_scene = self._model_views(targets)
-        num_views = scene.num_views
+        num_views = targets.num_views
         per_pass = self.config.views_per_pass or num_views
         num_passes = -(-num_views // per_pass)
         results = []
@@ -360,17 +414,28 @@ class Segmenter:
         order = torch.argsort(-scores, stable=True)
         masks, classes, scores = masks[order], classes[order], scores[order]
         keep = scores >= self.config.score_threshold
-        pixel_points = pixel_to_point(scene.depth, scene.intrinsics, scene.cam_to_world, targets.points,
-                                      max_distance=self.config.pixel_match_distance)
-        if scene_points is not None:  # the caller's own target points, exactly as given
-            world_points = scene_points.to(torch.float32)
-        else:
-            world_points = (targets.points.to(torch.float64) + origin).to(torch.float32)
-        return SceneInstances(points=world_points, masks=masks[keep], label_ids=self._label_ids(classes[keep]),
+        return SceneInstances(points=prepared.points, masks=masks[keep], label_ids=self._label_ids(classes[keep]),
                               scores=scores[keep], semantic=self._label_ids(semantic_scores.argmax(0)),
-                              classes=self.classes, colors=targets.colors, pixel_points=pixel_points,
-                              frame_ids=scene.frame_ids or list(range(num_views)),
-                              frame_names=scene.frame_names, scene_id=scene.scene_id)
+                              classes=self.classes, colors=targets.colors, pixel_points=prepared.pixel_points,
+                              frame_ids=targets.frame_ids or list(range(num_views)),
+                              frame_names=targets.frame_names, scene_id=targets.scene_id, frame=prepared.frame)
+
+
+@dataclass
+class PreparedScene:
+    """A scene ready for the model (:meth:`Segmenter.prepare_scene`).
+
+    scene: the views and target points (with colours, normals, segments) in the frame the
+    model runs in (aligned when ``frame.aligned``, re-centred, float32), views at the input
+    resolution; points: [M,3] float32 the same target points in the input frame (what results
+    carry); pixel_points: [V,H,W] int32 the target point each pixel sees (-1 none); frame: the
+    frame record (:class:`odinseg.data.gravity.SceneFrame`).
+    """
+
+    scene: Scene
+    points: torch.Tensor
+    pixel_points: torch.Tensor
+    frame: SceneFrame
 
 
 # ---------------------------------------------------------------------- checkpoints

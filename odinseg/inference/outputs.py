@@ -28,11 +28,12 @@ import numpy as np
 import torch
 
 from odinseg.data.classes import LABEL_DIVISOR
+from odinseg.data.gravity import SceneFrame, identity_frame
 from odinseg.inference.palette import class_colors, color_points_by_instance
 from odinseg.inference.results import ImageInstances, SceneInstances
 
-# predictions.json schema version (docs/predictions.md); 1 was the unversioned layout
-PREDICTIONS_VERSION = 2
+# predictions.json schema version (docs/predictions.md); 1 was the unversioned layout, 2 had no frame
+PREDICTIONS_VERSION = 3
 
 
 @dataclass
@@ -99,11 +100,27 @@ def _rounded(values, digits: int = 4) -> list[float]:
     return [round(float(v), digits) for v in values]
 
 
+def frame_record(frame: SceneFrame | None) -> dict:
+    """predictions.json's ``frame``: how the model's frame relates to the input's (identity and
+    +z up for None)."""
+    frame = identity_frame("") if frame is None else frame
+    floor = None
+    if frame.floor is not None:
+        f = frame.floor
+        floor = {"up": _rounded(f.up, 6), "height": round(f.height, 4), "tilt_deg": round(f.tilt_deg, 3),
+                 "num_points": f.num_points, "rms_m": round(f.rms_m, 5), "support": round(f.support, 5),
+                 "confident": f.confident}
+    return {"aligned": frame.aligned, "up": _rounded(frame.up, 6),
+            "transform": [_rounded(row, 9) for row in frame.transform], "floor": floor, "reason": frame.reason}
+
+
 def scene_predictions(result: SceneInstances) -> dict:
     """The content of predictions.json for a 3D result (every instance, descending score;
     schema: docs/predictions.md)."""
     boxes = _numpy(result.boxes())
-    oriented = _numpy(result.oriented_boxes())
+    oriented_tensor = result.oriented_boxes()
+    oriented = _numpy(oriented_tensor)
+    axes = _numpy(result.box_axes(oriented_tensor))
     centroids = _numpy(result.centroids())
     counts = _numpy(result.masks.sum(1))
     ids = _numpy(result.ids())
@@ -116,7 +133,7 @@ def scene_predictions(result: SceneInstances) -> dict:
             box = {"min": _rounded(low), "max": _rounded(high), "center": _rounded((low + high) / 2),
                    "size": _rounded(high - low)}
             obb = {"center": _rounded(oriented[k, :3]), "size": _rounded(oriented[k, 3:6]),
-                   "yaw": round(float(oriented[k, 6]), 5)}
+                   "yaw": round(float(oriented[k, 6]), 5), "axes": [_rounded(row, 6) for row in axes[k]]}
             centroid = _rounded(centroids[k])
         instances.append({"id": int(ids[k]), "label": name, "label_id": int(label_id),
                           "score": round(float(score), 5), "num_points": int(counts[k]),
@@ -127,8 +144,8 @@ def scene_predictions(result: SceneInstances) -> dict:
     return {"version": PREDICTIONS_VERSION, "scene_id": result.scene_id, "mode": "3d",
             "class_list": result.classes.name,
             "num_points": result.num_points, "num_views": result.num_views,
-            "num_instances": result.num_instances, "instances": instances,
-            "semantic_points": semantic}
+            "num_instances": result.num_instances, "frame": frame_record(result.frame),
+            "instances": instances, "semantic_points": semantic}
 
 
 def image_predictions(result: ImageInstances, name: str = "") -> dict:

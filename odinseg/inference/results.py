@@ -9,9 +9,11 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from odinseg.data.classes import LABEL_DIVISOR, ClassList
+from odinseg.data.gravity import SceneFrame
 from odinseg.evaluation.panoptic import (
     STUFF as STUFF_IDS,  # wall, floor, ceiling; the rest are things
 )
@@ -39,7 +41,9 @@ class SceneInstances:
     -1 where it sees none: the per-frame 2D masks are ``masks[:, pixel_points[v]]``),
     frame_ids [V] (dataset frame numbers), frame_names [V] or None (the capture's frame names,
     e.g. ``00042``: the overlays' file names), instance_ids [K] int64 or None (persistent ids of a
-    streaming map; None = ``k + 1``, see :meth:`ids`).
+    streaming map; None = ``k + 1``, see :meth:`ids`), frame: the frame the model ran in
+    relative to the points' (:class:`odinseg.data.gravity.SceneFrame`; its ``up`` is the
+    boxes' height axis), None = the points' own frame, +z up.
     """
 
     points: torch.Tensor
@@ -54,6 +58,7 @@ class SceneInstances:
     frame_names: list[str] | None = None
     scene_id: str = ""
     instance_ids: torch.Tensor | None = None
+    frame: SceneFrame | None = None
     _point_instance: dict[float, torch.Tensor] = field(default_factory=dict, init=False, repr=False,
                                                        compare=False)
 
@@ -106,6 +111,15 @@ class SceneInstances:
         """The instances scoring at least ``min_score`` (points and semantic unchanged)."""
         return self.select(self.scores >= min_score)
 
+    def in_input_frame(self, frame: SceneFrame) -> SceneInstances:
+        """These instances, computed in the frame ``frame.transform @ input``, with their points
+        mapped back to the input frame (float64) and ``frame`` recorded."""
+        if not frame.aligned:
+            return dataclasses.replace(self, frame=frame)
+        inverse = torch.from_numpy(np.linalg.inv(frame.transform))
+        points = self.points.to(torch.float64) @ inverse[:3, :3].T + inverse[:3, 3]
+        return dataclasses.replace(self, points=points.to(torch.float32), frame=frame)
+
     def deployable(self, *, score_threshold: float = 0.0, min_points: int = 0,
                    non_overlapping: bool = False) -> SceneInstances:
         """Instances for a robot rather than a benchmark: drop those scoring below
@@ -150,17 +164,45 @@ class SceneInstances:
         sums = self.masks.to(torch.float64) @ self.points.to(torch.float64)
         return torch.where(counts > 0, sums / counts.clamp_min(1), float("nan")).to(torch.float32)
 
+    def _up_rotation(self) -> np.ndarray | None:
+        """[3,3] float64 rotation that turns the up direction into +z (None: up is already +z)."""
+        return self.frame.rotation if self.frame is not None and self.frame.aligned else None
+
     def oriented_boxes(self) -> torch.Tensor:
-        """[K,7] float32 gravity-aligned boxes (cx, cy, cz, length, width, height, yaw), world z
-        up (see :func:`odinseg.geometry.boxes.oriented_box`); NaN for an empty mask."""
+        """[K,7] float32 boxes standing on the up direction (``frame.up``, else +z): the centre
+        (cx, cy, cz) in the points' frame, (length, width, height) with the height measured
+        along up, and yaw, the angle of the length axis about up (radians in (-pi/2, pi/2],
+        from the +x axis of the model's frame ``frame.transform @ points``; :func:`odinseg.
+        geometry.boxes.oriented_box` there). :meth:`box_axes` gives the axes in the points'
+        frame. NaN for an empty mask."""
         from odinseg.geometry.boxes import oriented_box
 
+        rotation = self._up_rotation()
         out = torch.full((self.num_instances, 7), float("nan"), dtype=torch.float32)
         for k in range(self.num_instances):
-            inside = self.points[self.masks[k]]
-            if inside.shape[0]:
-                out[k] = torch.as_tensor(oriented_box(inside.numpy()), dtype=torch.float32)
+            inside = self.points[self.masks[k]].numpy()
+            if inside.shape[0] == 0:
+                continue
+            if rotation is None:
+                out[k] = torch.as_tensor(oriented_box(inside), dtype=torch.float32)
+                continue
+            box = np.array(oriented_box(inside.astype(np.float64) @ rotation.T))
+            box[:3] = rotation.T @ box[:3]  # the centre back in the points' frame
+            out[k] = torch.from_numpy(box).to(torch.float32)
         return out
+
+    def box_axes(self, boxes: torch.Tensor | None = None) -> torch.Tensor:
+        """[K,3,3] float32: rows are the length, width and height directions of each oriented
+        box (:meth:`oriented_boxes`, or ``boxes [K,7]`` from it) in the points' frame."""
+        boxes = self.oriented_boxes() if boxes is None else boxes
+        yaw = boxes[:, 6].to(torch.float64)
+        cos, sin, zero = torch.cos(yaw), torch.sin(yaw), torch.zeros_like(yaw)
+        axes = torch.stack([torch.stack([cos, sin, zero], -1), torch.stack([-sin, cos, zero], -1),
+                            torch.stack([zero, zero, torch.ones_like(yaw)], -1)], 1)  # [K,3,3] model frame
+        rotation = self._up_rotation()
+        if rotation is not None:
+            axes = axes @ torch.from_numpy(rotation)  # row vectors: v_points = R^T v_model
+        return torch.where(torch.isnan(yaw)[:, None, None], float("nan"), axes).to(torch.float32)
 
     def boxes(self) -> torch.Tensor:
         """[K,6] float32 axis-aligned boxes (min xyz, max xyz) of each instance's points

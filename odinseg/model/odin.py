@@ -233,6 +233,14 @@ class ODIN(nn.Module):
     def dtype(self) -> torch.dtype:
         return self.pixel_mean.dtype
 
+    @property
+    def needs_world_frame(self) -> bool:
+        """Whether the outputs depend on where the world origin is, so a caller must pass
+        coordinates unmoved: the official token mode encodes world xyz (padding at world 0);
+        ours re-centres every scene itself and only needs coordinates exact to float32 near
+        its frame (docs/design.md#input-and-the-internal-frame)."""
+        return self.config.token_mode == "official"
+
     def _normalise(self, rgb: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int], tuple[int, int]]:
         """uint8 [N,3,H,W] -> normalised, zero-padded [N,3,Hp,Wp]; (H, W); (Hp, Wp)."""
         height, width = rgb.shape[-2:]
