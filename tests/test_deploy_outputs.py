@@ -113,10 +113,12 @@ def test_degenerate_point_sets():
     assert length == pytest.approx(math.sqrt(8)) and yaw == pytest.approx(math.pi / 4)
 
 
-def test_predictions_json_v2_boxes_and_centroids():
+def test_predictions_json_boxes_and_centroids():
     result = random_result(seed=2)
     data = json.loads(json.dumps(scene_predictions(result)))
-    assert data["version"] == PREDICTIONS_VERSION == 2
+    assert data["version"] == PREDICTIONS_VERSION == 3
+    assert data["frame"] == {"aligned": False, "up": [0.0, 0.0, 1.0], "transform": np.eye(4).tolist(),
+                             "floor": None, "reason": ""}  # no frame recorded: the points' own, z up
     for k, item in enumerate(data["instances"]):
         mask = result.masks[k].numpy()
         if not mask.any():
@@ -128,6 +130,8 @@ def test_predictions_json_v2_boxes_and_centroids():
         np.testing.assert_allclose(item["oriented_box"]["center"], box[:3], atol=1e-4)
         np.testing.assert_allclose(item["oriented_box"]["size"], box[3:6], atol=1e-4)
         assert item["oriented_box"]["yaw"] == pytest.approx(box[6], abs=1e-4)
+        c, s = math.cos(box[6]), math.sin(box[6])
+        np.testing.assert_allclose(item["oriented_box"]["axes"], [[c, s, 0], [-s, c, 0], [0, 0, 1]], atol=1e-5)
 
 
 def test_scene_outputs_deployment_files(tmp_path):

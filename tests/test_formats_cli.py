@@ -54,13 +54,18 @@ def test_align_up_on_a_y_up_capture(tmp_path, checkpoint, room, capsys):
     out = tmp_path / "aligned"
     assert segment([str(folder), "--out", str(out), "--align-up"], checkpoint) == 0
     printed = capsys.readouterr().out
-    assert "90.0 deg from +z" in printed and "aligned: floor normal -> +z" in printed
-    alignment = json.loads((out / "alignment.json").read_text())
-    T = np.array(alignment["transform"])
+    assert "90.0 deg from +z" in printed and "aligned: the model runs with the floor normal as +z" in printed
+    predictions = json.loads((out / "predictions.json").read_text())
+    frame = predictions["frame"]
+    T = np.array(frame["transform"])
+    assert frame["aligned"] and frame["floor"]["confident"]
     np.testing.assert_allclose(T[:3, :3] @ [0, 1.0, 0], [0, 0, 1.0], atol=1e-3)  # y-up -> z-up
+    np.testing.assert_allclose(frame["up"], [0, 1.0, 0], atol=1e-3)
     assert abs(T[2, 3]) < 2e-3  # the room's floor was at height 0
-    boxes = [instance["box"] for instance in json.loads((out / "predictions.json").read_text())["instances"]]
-    assert min(box["min"][2] for box in boxes) > -0.01  # nothing below the aligned floor
+    # the outputs stay in the capture's y-up frame: nothing below the floor along y
+    boxes = [instance["box"] for instance in predictions["instances"]]
+    assert min(box["min"][1] for box in boxes) > -0.01
+    assert not (out / "alignment.json").exists()
 
 
 def test_reader_options_and_bad_captures(tmp_path, checkpoint, room, capsys):

@@ -28,7 +28,7 @@ def test_deployment_flags_and_stream(tmp_path, checkpoint, scene, capsys):  # no
     printed = capsys.readouterr().out
     assert "keyframes" in printed and "model passes" in printed
     data = json.loads((out / "predictions.json").read_text())
-    assert data["version"] == 2
+    assert data["version"] == 3
     assert all(item["num_points"] >= 5 for item in data["instances"])
     assert len({item["id"] for item in data["instances"]}) == len(data["instances"])
     plys = list((out / "instances").glob("*.ply"))

@@ -77,8 +77,20 @@ def identity_frame(reason: str) -> SceneFrame:
     return SceneFrame(transform=np.eye(4), up=np.array([0.0, 0.0, 1.0]), aligned=False, floor=None, reason=reason)
 
 
-def choose_frame(floor: FloorEstimate | None, *, align_up: bool | None, failure: str = "") -> SceneFrame:
-    """The frame to segment in, given the floor estimate (None with ``failure``, why there is none).
+def camera_heading(cam_to_world: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """[3] the aligned frame's +x direction: the first camera's right axis (x), or its viewing
+    axis (z) when that is the more horizontal one (a camera rolled onto its side).
+    cam_to_world [V,4,4] OpenCV axes; up [3]."""
+    first = np.asarray(cam_to_world, dtype=np.float64)[0, :3, :3]
+    right, forward = first[:, 0], first[:, 2]
+    return right if abs(right @ up) <= abs(forward @ up) else forward
+
+
+def choose_frame(floor: FloorEstimate | None, *, align_up: bool | None, cam_to_world: np.ndarray,
+                 failure: str = "") -> SceneFrame:
+    """The frame to segment in, given the floor estimate (None with ``failure``, why there is
+    none) and the poses [V,4,4] (the heading, :func:`camera_heading`; so the aligned frame is
+    the same for any input axes).
 
     align_up None: align when the estimate is confident (:attr:`FloorEstimate.confident`);
     True: align, and an InputError ``align_up: ...`` when there is no confident estimate;
@@ -94,7 +106,8 @@ def choose_frame(floor: FloorEstimate | None, *, align_up: bool | None, failure:
             raise InputError(f"align_up: no confident floor to align to ({failure})")
         return SceneFrame(transform=np.eye(4), up=np.array([0.0, 0.0, 1.0]), aligned=False, floor=floor,
                           reason=failure)
-    return SceneFrame(transform=up_alignment(floor), up=np.asarray(floor.up, dtype=np.float64), aligned=True,
+    up = np.asarray(floor.up, dtype=np.float64)
+    return SceneFrame(transform=up_alignment(floor, heading=camera_heading(cam_to_world, up)), up=up, aligned=True,
                       floor=floor, reason="")
 
 
@@ -107,4 +120,5 @@ def scene_frame(scene: Scene, *, align_up: bool | None) -> SceneFrame:
         floor, failure = scene_floor(scene), ""
     except InputError as error:
         floor, failure = None, str(error)
-    return choose_frame(floor, align_up=align_up, failure=failure)
+    return choose_frame(floor, align_up=align_up, cam_to_world=scene.cam_to_world.double().cpu().numpy(),
+                        failure=failure)

@@ -117,10 +117,25 @@ def estimate_floor(points: np.ndarray, normals: np.ndarray, cam_to_world: np.nda
                          rms_m=float(np.sqrt(np.mean(residual ** 2))), support=len(chosen) / len(points))
 
 
-def up_alignment(floor: FloorEstimate) -> np.ndarray:
-    """The rigid transform [4,4] that turns ``floor.up`` into +z (smallest rotation, so the
-    heading is kept) and puts the floor at z = 0."""
+def up_alignment(floor: FloorEstimate, heading: np.ndarray | None = None) -> np.ndarray:
+    """The rigid transform [4,4] that turns ``floor.up`` into +z and puts the floor at z = 0.
+
+    heading: None keeps the input's heading (the smallest rotation); a direction [3] (e.g. the
+    first camera's right axis) becomes +x once projected onto the floor, so that the aligned
+    frame depends on the scene and not on the axes it came in (two captures of one room in
+    different world frames align to the same frame). Raises InputError when ``heading`` is
+    (nearly) vertical.
+    """
+    up = np.asarray(floor.up, dtype=np.float64)
     T = np.eye(4)
-    T[:3, :3] = rotation_between(floor.up, np.array([0.0, 0.0, 1.0]))
+    if heading is None:
+        T[:3, :3] = rotation_between(up, np.array([0.0, 0.0, 1.0]))
+    else:
+        heading = np.asarray(heading, dtype=np.float64)
+        along = heading - (heading @ up) * up
+        if np.linalg.norm(along) < 1e-3 * np.linalg.norm(heading):
+            raise InputError("heading: expected a direction that is not vertical")
+        x_axis = along / np.linalg.norm(along)
+        T[:3, :3] = np.stack([x_axis, np.cross(up, x_axis), up])  # rows: the aligned axes in the input frame
     T[2, 3] = -floor.height
     return T

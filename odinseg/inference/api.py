@@ -32,6 +32,7 @@ from odinseg.data.classes import ClassList
 from odinseg.data.scene import Scene, resize_image, resize_intrinsics
 from odinseg.errors import InputError
 from odinseg.geometry.normals import estimate_normals
+from odinseg.geometry.voxel import voxelize
 from odinseg.data.gravity import SceneFrame
 from odinseg.geometry.sensor_cloud import (
     PIXEL_MATCH_DISTANCE,
@@ -142,6 +143,16 @@ def _merge_passes(passes: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
     out_scores = torch.tensor([float(scores[m].sum()) / len(passes) for m in members], dtype=torch.float32)
     out_classes = torch.tensor([int(classes[m[0]]) for m in members], dtype=torch.int64)
     return out_masks, out_classes, out_scores
+
+
+def _voxel_order(points: torch.Tensor, voxel_size: float) -> torch.Tensor:
+    """[M] int64: the points sorted by their voxel key (x, then y, then z), ties by coordinates.
+    Superpoints depend on the points' order, so a cloud built in the input's axes is put in
+    this order in the model's frame: two captures of one room in different frames then give
+    the same segments. points: [M,3]."""
+    index, _ = voxelize(points, voxel_size)
+    xyz = points.to(torch.float64).numpy()
+    return torch.from_numpy(np.lexsort((xyz[:, 2], xyz[:, 1], xyz[:, 0], index.numpy())))
 
 
 def custom_classes(class_names: Sequence[str]) -> ClassList:
@@ -335,7 +346,8 @@ class Segmenter:
                 floor = dataclasses.replace(floor, height=floor.height + float(np.dot(floor.up, origin.numpy())))
             except InputError as error:
                 failure = str(error)
-        frame = choose_frame(floor, align_up=align_up, failure=failure)
+        frame = choose_frame(floor, align_up=align_up, cam_to_world=scene.cam_to_world.double().cpu().numpy(),
+                             failure=failure)
         if scene.points is None:
             local = dataclasses.replace(local, points=scan.points, colors=scan.colors, normals=scan.normals)
             input_points = (scan.points.to(torch.float64) + origin).to(torch.float32)
@@ -351,6 +363,15 @@ class Segmenter:
             to_model = T.clone()
             to_model[:3, 3] += T[:3, :3] @ origin - model_origin  # local -> model frame
             local = local.transformed(to_model)
+            if scene.points is None:  # the cloud in the model frame's voxel order, whatever the input axes
+                order = _voxel_order(local.points, self.config.voxel_size)
+                local = dataclasses.replace(local, points=local.points[order], colors=local.colors[order],
+                                            normals=local.normals[order])
+                input_points = input_points[order]
+                rank = torch.empty_like(order)
+                rank[order] = torch.arange(order.numel())
+                mapped = scan.pixel_points >= 0
+                scan.pixel_points[mapped] = rank[scan.pixel_points[mapped].long()].to(torch.int32)
         return PreparedScene(scene=self.prepare_targets(local), points=input_points,
                              pixel_points=scan.pixel_points, frame=frame)
 

@@ -67,13 +67,23 @@ def write_rerun(result: SceneInstances, path: str | Path, *, scene: Scene | None
             static=True)
     shown = np.nonzero((_numpy(result.scores) >= min_score) & _numpy(result.masks.any(1)))[0]
     if shown.size:
-        boxes = _numpy(result.oriented_boxes())[shown]
+        oriented = result.oriented_boxes()
+        boxes = _numpy(oriented)[shown]
+        if result.frame is not None and result.frame.aligned:  # boxes stand on the floor normal
+            from scipy.spatial.transform import Rotation
+
+            rotvecs = Rotation.from_matrix(_numpy(result.box_axes(oriented))[shown].transpose(0, 2, 1)).as_rotvec()
+            angles = np.linalg.norm(rotvecs, axis=1)
+            axes = rotvecs / np.where(angles > 0, angles, 1.0)[:, None] + (angles == 0)[:, None] * [0.0, 0.0, 1.0]
+        else:  # about +z
+            angles, axes = boxes[:, 6], np.tile([0.0, 0.0, 1.0], (len(shown), 1))
         palette = color_points_by_instance(np.arange(result.num_instances), result.num_instances)
         names = result.label_names()
         ids, scores = _numpy(result.ids()), _numpy(result.scores)
         rec.log("world/boxes", rr.Boxes3D(
             centers=boxes[:, :3], half_sizes=boxes[:, 3:6] / 2,
-            rotation_axis_angles=[rr.RotationAxisAngle(axis=[0.0, 0.0, 1.0], radians=float(y)) for y in boxes[:, 6]],
+            rotation_axis_angles=[rr.RotationAxisAngle(axis=axis.tolist(), radians=float(angle))
+                                  for axis, angle in zip(axes, angles)],
             colors=palette[shown], labels=[f"{names[k]} {int(ids[k])} {scores[k]:.2f}" for k in shown],
             class_ids=_numpy(result.label_ids)[shown]), static=True)
     if scene is not None:

@@ -1,0 +1,200 @@
+"""``segment`` results in the user's own frame (issue 26) from one pass over the depth (issue 25
+item 2): every view is unprojected once per run, the model runs floor-aligned when the floor
+estimate is confident, and every output comes back in the input frame. A y-down SLAM-frame copy
+of a z-up room must give the z-up room's instances, rotated (analytic: the rotation is a signed
+axis permutation, exact in floating point)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from plyfile import PlyData
+
+import odinseg
+from odinseg.cli import main
+from odinseg.data.gravity import scene_floor
+from odinseg.data.scene import Scene
+from odinseg.geometry import knn
+from odinseg.geometry.sensor_cloud import VOXEL_SIZE, pixel_to_point, sensor_cloud
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_inference_api import room_scene  # noqa: E402
+from test_inference_cli import one_line_error, write_plain_folder  # noqa: E402
+
+# z-up -> y-down (TUM / ORB-SLAM style: the floor normal is -y): (x, y, z) -> (x, -z, y)
+Z_UP_TO_Y_DOWN = np.array([[1.0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]])
+# The two runs see float32 poses rounded after subtracting different lattice origins (~1e-8 m
+# apart): the same cloud points to 1e-5 m; masks, classes and semantics agree on >= 99.9% of
+# points, scores to 1e-4 (measured: identical).
+POINT_ATOL = 1e-5
+AGREEMENT = 0.999
+SCORE_ATOL = 1e-4
+
+
+def segment(args: list[str], checkpoint: Path) -> int:
+    return main(["segment", *args, "--checkpoint", str(checkpoint), "--short-edge", "0", "--min-score", "0"])
+
+
+@pytest.fixture(scope="module")
+def segmenter(checkpoint):
+    return odinseg.load_model(checkpoint, short_edge=None)
+
+
+@pytest.fixture(scope="module")
+def z_up() -> Scene:
+    return room_scene(num_views=4, hw=(36, 48), seed=1)
+
+
+@pytest.fixture(scope="module")
+def runs(segmenter, z_up):
+    y_down = z_up.transformed(torch.from_numpy(Z_UP_TO_Y_DOWN))
+    return y_down, segmenter.segment_scene(z_up, align_up=None), segmenter.segment_scene(y_down, align_up=None)
+
+
+def test_each_view_is_unprojected_once_and_outputs_are_unchanged(tmp_path, checkpoint, z_up, monkeypatch, capsys):
+    from odinseg.geometry import projection
+
+    original = projection.unproject
+    calls = []  # (module of the caller, views, stride)
+
+    def counting(depth, intrinsics, cam_to_world, *, stride=1):
+        calls.append((sys._getframe(1).f_globals["__name__"], depth.shape[0], depth.shape[1:], stride))
+        return original(depth, intrinsics, cam_to_world, stride=stride)
+
+    for module in [m for name, m in sys.modules.items() if name.startswith("odinseg")]:
+        for attribute, value in list(vars(module).items()):
+            if value is original:
+                monkeypatch.setattr(module, attribute, counting)
+    folder = write_plain_folder(z_up, tmp_path / "room")
+    assert segment([str(folder), "--out", str(tmp_path / "out")], checkpoint) == 0
+    printed = capsys.readouterr().out
+    outside_model = [c for c in calls if not c[0].startswith("odinseg.model")]
+    model = [c for c in calls if c[0].startswith("odinseg.model")]
+    # floor, sensor cloud, normals, superpoints and the pixel map: one pass, each view once
+    assert sum(c[1] for c in outside_model) == z_up.num_views
+    assert {(c[2], c[3]) for c in outside_model} == {(z_up.depth.shape[1:], 1)}
+    # the model lifts its own input (the views at the model's size, stride 4) once per pass
+    assert sum(c[1] for c in model) == z_up.num_views and {c[3] for c in model} == {4}
+
+    monkeypatch.undo()
+    # the floor from that pass is the estimate of the depth maps on their own
+    assert scene_floor(z_up).describe() in printed
+    # without alignment: the pre-change pipeline (re-centre, sensor cloud, model), exactly
+    segmenter = odinseg.load_model(checkpoint, short_edge=None)
+    result = segmenter.segment_scene(z_up)
+    local, origin = segmenter.recentre(z_up)
+    points, _, _ = sensor_cloud(local.depth, local.intrinsics, local.cam_to_world, local.rgb)
+    assert torch.equal(result.points, (points.double() + origin).float())
+    masks, classes, scores, _ = segmenter._run_pass(segmenter._model_views(segmenter.prepare_targets(local)))
+    order = torch.argsort(-scores, stable=True)
+    assert torch.equal(result.masks, masks[order]) and torch.equal(result.scores, scores[order])
+    # pixel -> point: each pixel's own voxel, against the nearest voxel mean within 5 cm
+    nearest = pixel_to_point(local.depth, local.intrinsics, local.cam_to_world, points)
+    valid = z_up.depth > 0
+    assert (result.pixel_points[valid] >= 0).all()
+    assert (result.pixel_points[valid] == nearest[valid]).float().mean() >= AGREEMENT
+    xyz, _ = original(local.depth.double(), local.intrinsics.double(), local.cam_to_world.double())
+    gap = (xyz[valid] - points.double()[result.pixel_points[valid].long()]).norm(dim=-1)
+    assert float(gap.max()) <= VOXEL_SIZE * 3 ** 0.5 / 2 + 1e-6  # within half a voxel diagonal
+
+
+def matching(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """[M] index into b of each point of a (the same point set, up to POINT_ATOL)."""
+    distance, index = knn(a, b, 1)
+    assert float(distance.max()) < POINT_ATOL
+    assert torch.unique(index[:, 0]).numel() == a.shape[0]  # a bijection
+    return index[:, 0]
+
+
+def test_a_y_down_slam_frame_gives_the_z_up_instances_in_its_own_frame(runs):
+    y_down, up_result, down_result = runs
+    R = torch.from_numpy(Z_UP_TO_Y_DOWN[:3, :3]).float()
+    for result in (up_result, down_result):
+        assert result.frame.aligned and result.frame.floor.confident
+    np.testing.assert_allclose(down_result.frame.up, [0, -1.0, 0], atol=1e-6)
+    np.testing.assert_allclose(down_result.frame.up, Z_UP_TO_Y_DOWN[:3, :3] @ up_result.frame.up, atol=1e-9)
+    np.testing.assert_allclose(down_result.frame.transform, up_result.frame.transform @ np.linalg.inv(Z_UP_TO_Y_DOWN),
+                               atol=1e-9)
+    # the same points, in each input's own frame
+    assert down_result.num_points == up_result.num_points
+    same = matching(up_result.points @ R.T, down_result.points)  # up point i is down point same[i]
+    assert up_result.num_instances == down_result.num_instances
+    assert torch.equal(up_result.label_ids, down_result.label_ids)
+    torch.testing.assert_close(up_result.scores, down_result.scores, atol=SCORE_ATOL, rtol=0)
+    agree = (up_result.masks == down_result.masks[:, same]).float().mean(1)
+    assert float(agree.min()) >= AGREEMENT
+    assert (up_result.semantic == down_result.semantic[same]).float().mean() >= AGREEMENT
+    pixel = down_result.pixel_points
+    inverse = torch.empty_like(same)
+    inverse[same] = torch.arange(same.numel())
+    mapped = torch.where(pixel >= 0, inverse[pixel.clamp_min(0).long()].int(), -1)
+    assert torch.equal(mapped, up_result.pixel_points)
+    # boxes stand on the floor normal: the same boxes, rotated; height = extent along up
+    up_boxes, down_boxes = up_result.oriented_boxes(), down_result.oriented_boxes()
+    shown = ~torch.isnan(up_boxes[:, 0])
+    torch.testing.assert_close(down_boxes[shown, :3], up_boxes[shown, :3] @ R.T, atol=1e-4, rtol=0)
+    torch.testing.assert_close(down_boxes[shown, 3:], up_boxes[shown, 3:], atol=1e-4, rtol=0)
+    torch.testing.assert_close(down_result.box_axes()[shown], up_result.box_axes()[shown] @ R.T, atol=1e-5, rtol=0)
+    up = torch.from_numpy(down_result.frame.up).float()
+    for k in torch.nonzero(shown).flatten().tolist():
+        along = down_result.points[down_result.masks[k]] @ up
+        assert float(down_boxes[k, 5]) == pytest.approx(float(along.max() - along.min()), abs=1e-5)
+
+
+def test_predictions_json_records_the_frame(tmp_path, checkpoint, runs, capsys):
+    y_down, up_result, _ = runs
+    folder = write_plain_folder(y_down, tmp_path / "slam")
+    out = tmp_path / "out"
+    assert segment([str(folder), "--out", str(out)], checkpoint) == 0
+    printed = capsys.readouterr().out
+    assert "90.0 deg from +z" in printed and "aligned: the model runs with the floor normal as +z" in printed
+    data = json.loads((out / "predictions.json").read_text())
+    frame = data["frame"]
+    assert frame["aligned"] is True and frame["reason"] == ""
+    np.testing.assert_allclose(frame["up"], [0, -1, 0], atol=1e-4)
+    T = np.array(frame["transform"])
+    np.testing.assert_allclose(T[:3, :3] @ frame["up"], [0, 0, 1], atol=1e-6)  # input -> model: up -> +z
+    assert set(frame["floor"]) == {"up", "height", "tilt_deg", "num_points", "rms_m", "support", "confident"}
+    assert frame["floor"]["confident"] is True and frame["floor"]["tilt_deg"] == pytest.approx(90, abs=0.1)
+    # PLY and JSON in the capture's y-down frame: the z-up run's points, rotated
+    vertex = PlyData.read(str(out / "instances.ply"))["vertex"].data
+    ply = torch.from_numpy(np.stack([vertex["x"], vertex["y"], vertex["z"]], 1).astype(np.float32))
+    R = torch.from_numpy(Z_UP_TO_Y_DOWN[:3, :3]).float()
+    matching(up_result.points @ R.T, ply)
+    item = data["instances"][0]
+    k_points = up_result.points[up_result.masks[0]] @ R.T
+    np.testing.assert_allclose(item["centroid"], k_points.double().mean(0).numpy(), atol=1e-3)
+    np.testing.assert_allclose(item["oriented_box"]["axes"][2], frame["up"], atol=1e-4)
+    assert item["oriented_box"]["size"][2] == pytest.approx(float(up_result.oriented_boxes()[0, 5]), abs=1e-3)
+
+
+def wall_scene() -> Scene:
+    """Two views of a wall 2 m ahead: no upward-facing surface."""
+    height, width = 24, 32
+    K = torch.tensor([[30.0, 0, 15.5], [0, 30.0, 11.5], [0, 0, 1]])
+    poses = torch.eye(4).repeat(2, 1, 1)
+    poses[1, 0, 3] = 0.1
+    rgb = torch.randint(0, 256, (2, 3, height, width), generator=torch.Generator().manual_seed(0), dtype=torch.uint8)
+    return Scene(rgb=rgb, depth=torch.full((2, height, width), 2.0), intrinsics=K.repeat(2, 1, 1),
+                 cam_to_world=poses, scene_id="wall")
+
+
+def test_no_floor_says_so_and_names_the_option(tmp_path, checkpoint, capsys):
+    folder = write_plain_folder(wall_scene(), tmp_path / "wall")
+    assert segment([str(folder), "--out", str(tmp_path / "auto")], checkpoint) == 0
+    printed = capsys.readouterr().out
+    warning = [line for line in printed.splitlines() if line.startswith("floor: no confident estimate")]
+    assert len(warning) == 1 and "upward-facing points" in warning[0] and "--no-align-up" in warning[0]
+    frame = json.loads((tmp_path / "auto" / "predictions.json").read_text())["frame"]
+    assert frame["aligned"] is False and frame["floor"] is None and "upward-facing" in frame["reason"]
+    assert frame["transform"] == np.eye(4).tolist() and frame["up"] == [0, 0, 1]
+    assert segment([str(folder), "--out", str(tmp_path / "forced"), "--align-up"], checkpoint) == 2
+    assert one_line_error(capsys).startswith("--align-up: no confident floor to align to (wall: only 0 upward")
+    assert not (tmp_path / "forced").exists()
+    assert segment([str(folder), "--out", str(tmp_path / "off"), "--no-align-up"], checkpoint) == 0
+    assert "floor" not in capsys.readouterr().out  # not estimated
