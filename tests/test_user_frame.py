@@ -6,6 +6,7 @@ axis permutation, exact in floating point)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -28,12 +29,17 @@ from test_inference_cli import one_line_error, write_plain_folder  # noqa: E402
 
 # z-up -> y-down (TUM / ORB-SLAM style: the floor normal is -y): (x, y, z) -> (x, -z, y)
 Z_UP_TO_Y_DOWN = np.array([[1.0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]])
-# The two runs see float32 poses rounded after subtracting different lattice origins (~1e-8 m
-# apart): the same cloud points to 1e-5 m; masks, classes and semantics agree on >= 99.9% of
-# points, scores to 1e-4 (measured: identical).
+# The two inputs reach the re-centred frame with float32 poses rounded apart by an ulp, so cloud
+# points agree to 1e-5 m (measured 1.2e-7), and the model, which runs in the same aligned frame
+# for both, gives the same instances: scores to 1e-5 (measured 2e-8), masks exactly. Superpoints
+# (Felzenszwalb-Huttenlocher on a kNN graph: sorted edge weights, exact ties on the synthetic
+# planes) turn such ulps into other segments, so the instance comparison runs without them and
+# the default run is held to the same points and >= 99% equal semantics (measured 100% here,
+# 99.8% on a synthetic 6-view scene with the shipped model).
 POINT_ATOL = 1e-5
+SCORE_ATOL = 1e-5
 AGREEMENT = 0.999
-SCORE_ATOL = 1e-4
+SEMANTIC_AGREEMENT = 0.99
 
 
 def segment(args: list[str], checkpoint: Path) -> int:
@@ -47,13 +53,20 @@ def segmenter(checkpoint):
 
 @pytest.fixture(scope="module")
 def z_up() -> Scene:
-    return room_scene(num_views=4, hw=(36, 48), seed=1)
+    """The box room, depth in whole millimetres (so a plain-layout folder holds it exactly)."""
+    room = room_scene(num_views=4, hw=(36, 48), seed=1)
+    return dataclasses.replace(room, depth=torch.round(room.depth * 1000) / 1000)
 
 
 @pytest.fixture(scope="module")
-def runs(segmenter, z_up):
-    y_down = z_up.transformed(torch.from_numpy(Z_UP_TO_Y_DOWN))
-    return y_down, segmenter.segment_scene(z_up, align_up=None), segmenter.segment_scene(y_down, align_up=None)
+def y_down(z_up) -> Scene:
+    return z_up.transformed(torch.from_numpy(Z_UP_TO_Y_DOWN))
+
+
+@pytest.fixture(scope="module")
+def runs(checkpoint, z_up, y_down):
+    strict = odinseg.load_model(checkpoint, short_edge=None, superpoints=False)
+    return strict.segment_scene(z_up, align_up=None), strict.segment_scene(y_down, align_up=None)
 
 
 def test_each_view_is_unprojected_once_and_outputs_are_unchanged(tmp_path, checkpoint, z_up, monkeypatch, capsys):
@@ -103,6 +116,14 @@ def test_each_view_is_unprojected_once_and_outputs_are_unchanged(tmp_path, check
     assert float(gap.max()) <= VOXEL_SIZE * 3 ** 0.5 / 2 + 1e-6  # within half a voxel diagonal
 
 
+def pixel_points_in(result, same: torch.Tensor) -> torch.Tensor:
+    """result.pixel_points renumbered to the other run's points (its point i is ours same[i])."""
+    inverse = torch.empty_like(same)
+    inverse[same] = torch.arange(same.numel())
+    pixel = result.pixel_points
+    return torch.where(pixel >= 0, inverse[pixel.clamp_min(0).long()].int(), -1)
+
+
 def matching(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """[M] index into b of each point of a (the same point set, up to POINT_ATOL)."""
     distance, index = knn(a, b, 1)
@@ -112,7 +133,7 @@ def matching(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def test_a_y_down_slam_frame_gives_the_z_up_instances_in_its_own_frame(runs):
-    y_down, up_result, down_result = runs
+    up_result, down_result = runs
     R = torch.from_numpy(Z_UP_TO_Y_DOWN[:3, :3]).float()
     for result in (up_result, down_result):
         assert result.frame.aligned and result.frame.floor.confident
@@ -126,14 +147,9 @@ def test_a_y_down_slam_frame_gives_the_z_up_instances_in_its_own_frame(runs):
     assert up_result.num_instances == down_result.num_instances
     assert torch.equal(up_result.label_ids, down_result.label_ids)
     torch.testing.assert_close(up_result.scores, down_result.scores, atol=SCORE_ATOL, rtol=0)
-    agree = (up_result.masks == down_result.masks[:, same]).float().mean(1)
-    assert float(agree.min()) >= AGREEMENT
-    assert (up_result.semantic == down_result.semantic[same]).float().mean() >= AGREEMENT
-    pixel = down_result.pixel_points
-    inverse = torch.empty_like(same)
-    inverse[same] = torch.arange(same.numel())
-    mapped = torch.where(pixel >= 0, inverse[pixel.clamp_min(0).long()].int(), -1)
-    assert torch.equal(mapped, up_result.pixel_points)
+    assert torch.equal(up_result.masks, down_result.masks[:, same])
+    assert torch.equal(up_result.semantic, down_result.semantic[same])
+    assert torch.equal(pixel_points_in(down_result, same), up_result.pixel_points)
     # boxes stand on the floor normal: the same boxes, rotated; height = extent along up
     up_boxes, down_boxes = up_result.oriented_boxes(), down_result.oriented_boxes()
     shown = ~torch.isnan(up_boxes[:, 0])
@@ -146,8 +162,16 @@ def test_a_y_down_slam_frame_gives_the_z_up_instances_in_its_own_frame(runs):
         assert float(down_boxes[k, 5]) == pytest.approx(float(along.max() - along.min()), abs=1e-5)
 
 
-def test_predictions_json_records_the_frame(tmp_path, checkpoint, runs, capsys):
-    y_down, up_result, _ = runs
+def test_with_superpoints_the_same_points_and_semantics(segmenter, z_up, y_down):
+    up_result, down_result = segmenter.segment_scene(z_up, align_up=None), segmenter.segment_scene(y_down, align_up=None)
+    R = torch.from_numpy(Z_UP_TO_Y_DOWN[:3, :3]).float()
+    same = matching(up_result.points @ R.T, down_result.points)
+    assert torch.equal(pixel_points_in(down_result, same), up_result.pixel_points)
+    assert (up_result.semantic == down_result.semantic[same]).float().mean() >= SEMANTIC_AGREEMENT
+
+
+def test_predictions_json_records_the_frame(tmp_path, checkpoint, runs, y_down, capsys):
+    up_result, _ = runs
     folder = write_plain_folder(y_down, tmp_path / "slam")
     out = tmp_path / "out"
     assert segment([str(folder), "--out", str(out)], checkpoint) == 0
@@ -159,6 +183,7 @@ def test_predictions_json_records_the_frame(tmp_path, checkpoint, runs, capsys):
     np.testing.assert_allclose(frame["up"], [0, -1, 0], atol=1e-4)
     T = np.array(frame["transform"])
     np.testing.assert_allclose(T[:3, :3] @ frame["up"], [0, 0, 1], atol=1e-6)  # input -> model: up -> +z
+    np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)
     assert set(frame["floor"]) == {"up", "height", "tilt_deg", "num_points", "rms_m", "support", "confident"}
     assert frame["floor"]["confident"] is True and frame["floor"]["tilt_deg"] == pytest.approx(90, abs=0.1)
     # PLY and JSON in the capture's y-down frame: the z-up run's points, rotated
@@ -166,11 +191,16 @@ def test_predictions_json_records_the_frame(tmp_path, checkpoint, runs, capsys):
     ply = torch.from_numpy(np.stack([vertex["x"], vertex["y"], vertex["z"]], 1).astype(np.float32))
     R = torch.from_numpy(Z_UP_TO_Y_DOWN[:3, :3]).float()
     matching(up_result.points @ R.T, ply)
-    item = data["instances"][0]
-    k_points = up_result.points[up_result.masks[0]] @ R.T
-    np.testing.assert_allclose(item["centroid"], k_points.double().mean(0).numpy(), atol=1e-3)
-    np.testing.assert_allclose(item["oriented_box"]["axes"][2], frame["up"], atol=1e-4)
-    assert item["oriented_box"]["size"][2] == pytest.approx(float(up_result.oriented_boxes()[0, 5]), abs=1e-3)
+    up = np.array(frame["up"])
+    for k, item in enumerate(data["instances"][:5]):  # against the full masks of the ScanNet files
+        mask = np.loadtxt(out / "scannet" / "instance" / "pred_mask" / f"slam_{k}.txt", dtype=bool)
+        inside = ply.numpy()[mask].astype(np.float64)
+        np.testing.assert_allclose(item["centroid"], inside.mean(0), atol=1e-3)
+        along = inside @ up
+        box = item["oriented_box"]
+        assert box["size"][2] == pytest.approx(along.max() - along.min(), abs=1e-3)  # height along up
+        np.testing.assert_allclose(box["axes"][2], up, atol=1e-4)
+        assert (box["center"] @ up) == pytest.approx((along.max() + along.min()) / 2, abs=1e-3)
 
 
 def wall_scene() -> Scene:
@@ -194,7 +224,9 @@ def test_no_floor_says_so_and_names_the_option(tmp_path, checkpoint, capsys):
     assert frame["aligned"] is False and frame["floor"] is None and "upward-facing" in frame["reason"]
     assert frame["transform"] == np.eye(4).tolist() and frame["up"] == [0, 0, 1]
     assert segment([str(folder), "--out", str(tmp_path / "forced"), "--align-up"], checkpoint) == 2
-    assert one_line_error(capsys).startswith("--align-up: no confident floor to align to (wall: only 0 upward")
+    assert "error: --align-up: no confident floor to align to (wall: only 0 upward-facing" in one_line_error(capsys)
     assert not (tmp_path / "forced").exists()
     assert segment([str(folder), "--out", str(tmp_path / "off"), "--no-align-up"], checkpoint) == 0
-    assert "floor" not in capsys.readouterr().out  # not estimated
+    assert not [line for line in capsys.readouterr().out.splitlines() if line.startswith("floor")]  # not estimated
+    frame = json.loads((tmp_path / "off" / "predictions.json").read_text())["frame"]
+    assert frame["aligned"] is False and frame["floor"] is None and frame["reason"] == "alignment not requested"
