@@ -11,7 +11,12 @@ import torch
 
 from odinseg.data.scene import Scene
 from odinseg.errors import InputError
-from odinseg.geometry.gravity import CONFIDENT_FLOOR_SUPPORT, FloorEstimate, estimate_floor, up_alignment
+from odinseg.geometry.gravity import (
+    CONFIDENT_FLOOR_SUPPORT,
+    FloorEstimate,
+    estimate_floor,
+    up_alignment,
+)
 
 # SceneFrame.reason when alignment was not asked for (the floor is then not estimated)
 SKIPPED = "alignment not requested"

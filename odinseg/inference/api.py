@@ -29,17 +29,17 @@ import torch
 
 from odinseg import checkpoint
 from odinseg.data.classes import ClassList
+from odinseg.data.gravity import SceneFrame
 from odinseg.data.scene import Scene, resize_image, resize_intrinsics
 from odinseg.errors import InputError
 from odinseg.geometry.normals import estimate_normals
-from odinseg.geometry.voxel import voxelize
-from odinseg.data.gravity import SceneFrame
 from odinseg.geometry.sensor_cloud import (
     PIXEL_MATCH_DISTANCE,
     VOXEL_SIZE,
     scan_depth,
     sensor_cloud,
 )
+from odinseg.geometry.voxel import voxelize
 from odinseg.inference.results import ImageInstances, SceneInstances
 
 log = logging.getLogger(__name__)
@@ -55,8 +55,10 @@ class SegmenterConfig:
     images) larger than this are downscaled so their shorter edge has this many pixels before the model (240 = the paper's ScanNet test size;
     None = native size; outputs stay at the input resolution); score_threshold: drop instances scoring below (0 = keep all, as
     the benchmark protocol wants); topk: instances per pass (None = the number of queries);
-    superpoints: compute segments for target points that have none; merge_iou: passes'
-    instances of one class whose masks overlap more than this are one instance.
+    superpoints: compute segments for target points that have none; pixel_match_distance: a
+    pixel maps to the nearest mesh vertex within this distance (with the sensor cloud as
+    targets, to the voxel it was pooled into); merge_iou: passes' instances of one class whose
+    masks overlap more than this are one instance.
     """
 
     views_per_pass: int = 30
@@ -353,27 +355,39 @@ class Segmenter:
             input_points = (scan.points.to(torch.float64) + origin).to(torch.float32)
         else:
             input_points = scene.points.to(torch.float32)
-        if frame.aligned:  # input -> aligned -> re-centred on the aligned frame's lattice origin
-            T = torch.from_numpy(frame.transform)
-            aligned_c2w = T @ scene.cam_to_world.to(torch.float64).cpu()
-            aligned_points = None  # the lattice origin takes given points into account, as recentre does
-            if scene.points is not None:
-                aligned_points = scene.points.to(torch.float64).cpu() @ T[:3, :3].T + T[:3, 3]
-            model_origin = self.frame_origin(aligned_c2w, aligned_points)
-            to_model = T.clone()
-            to_model[:3, 3] += T[:3, :3] @ origin - model_origin  # local -> model frame
-            local = local.transformed(to_model)
-            if scene.points is None:  # the cloud in the model frame's voxel order, whatever the input axes
-                order = _voxel_order(local.points, self.config.voxel_size)
-                local = dataclasses.replace(local, points=local.points[order], colors=local.colors[order],
-                                            normals=local.normals[order])
-                input_points = input_points[order]
-                rank = torch.empty_like(order)
-                rank[order] = torch.arange(order.numel())
-                mapped = scan.pixel_points >= 0
-                scan.pixel_points[mapped] = rank[scan.pixel_points[mapped].long()].to(torch.int32)
-        return PreparedScene(scene=self.prepare_targets(local), points=input_points,
-                             pixel_points=scan.pixel_points, frame=frame)
+        pixel_points = scan.pixel_points
+        if frame.aligned:
+            local, input_points, pixel_points = self._to_aligned(scene, local, origin, frame, input_points,
+                                                                 pixel_points)
+        return PreparedScene(scene=self.prepare_targets(local), points=input_points, pixel_points=pixel_points,
+                             frame=frame)
+
+    def _to_aligned(self, scene: Scene, local: Scene, origin: torch.Tensor, frame: SceneFrame,
+                    input_points: torch.Tensor, pixel_points: torch.Tensor
+                    ) -> tuple[Scene, torch.Tensor, torch.Tensor]:
+        """``local`` (re-centred on ``origin``, with its targets) moved into the aligned frame
+        re-centred on that frame's own lattice origin; a sensor cloud is put in that frame's
+        voxel order (:func:`_voxel_order`), with ``input_points`` and ``pixel_points`` [V,H,W]
+        renumbered to match. Returns (scene, input_points, pixel_points)."""
+        T = torch.from_numpy(frame.transform)
+        aligned_points = None  # the lattice origin takes given points into account, as recentre does
+        if scene.points is not None:
+            aligned_points = scene.points.to(torch.float64).cpu() @ T[:3, :3].T + T[:3, 3]
+        model_origin = self.frame_origin(T @ scene.cam_to_world.to(torch.float64).cpu(), aligned_points)
+        to_model = T.clone()
+        to_model[:3, 3] += T[:3, :3] @ origin - model_origin  # local -> aligned, re-centred
+        local = local.transformed(to_model)
+        if scene.points is not None:
+            return local, input_points, pixel_points
+        order = _voxel_order(local.points, self.config.voxel_size)
+        local = dataclasses.replace(local, points=local.points[order], colors=local.colors[order],
+                                    normals=local.normals[order])
+        rank = torch.empty_like(order)
+        rank[order] = torch.arange(order.numel())
+        mapped = pixel_points >= 0
+        pixel_points = pixel_points.clone()
+        pixel_points[mapped] = rank[pixel_points[mapped].long()].to(torch.int32)
+        return local, input_points[order], pixel_points
 
     def _model_views(self, scene: Scene) -> Scene:
         """The views resized for the model (short_edge), target points unchanged."""

@@ -97,7 +97,7 @@ def write_semantic_ply(result: SceneInstances, path: str | Path, min_score: floa
 
 
 def _rounded(values, digits: int = 4) -> list[float]:
-    return [round(float(v), digits) for v in values]
+    return [round(float(v), digits) + 0.0 for v in values]  # + 0.0: no -0.0
 
 
 def frame_record(frame: SceneFrame | None) -> dict:
