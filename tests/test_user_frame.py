@@ -18,9 +18,11 @@ from plyfile import PlyData
 
 import odinseg
 from odinseg.cli import main
-from odinseg.data.gravity import scene_floor
+from odinseg.data.gravity import camera_heading, choose_frame, scene_floor
 from odinseg.data.scene import Scene
+from odinseg.errors import InputError
 from odinseg.geometry import knn
+from odinseg.geometry.gravity import CONFIDENT_FLOOR_SUPPORT, FloorEstimate, up_alignment
 from odinseg.geometry.sensor_cloud import VOXEL_SIZE, pixel_to_point, sensor_cloud
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -230,3 +232,31 @@ def test_no_floor_says_so_and_names_the_option(tmp_path, checkpoint, capsys):
     assert not [line for line in capsys.readouterr().out.splitlines() if line.startswith("floor")]  # not estimated
     frame = json.loads((tmp_path / "off" / "predictions.json").read_text())["frame"]
     assert frame["aligned"] is False and frame["floor"] is None and frame["reason"] == "alignment not requested"
+
+
+def test_the_aligned_frame_takes_its_heading_from_the_first_camera():
+    floor = FloorEstimate(up=np.array([0.0, -1.0, 0.0]), height=0.25, tilt_deg=90.0, num_points=500, rms_m=0.01,
+                          support=0.3)
+    T = up_alignment(floor, heading=np.array([1.0, 0.2, 0.0]))  # projected onto the floor: +x
+    np.testing.assert_allclose(T[:3, :3], np.linalg.inv(Z_UP_TO_Y_DOWN)[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(T[:3, 3], [0, 0, -0.25])  # the floor at z = 0
+    with pytest.raises(InputError, match="heading: expected a direction that is not vertical"):
+        up_alignment(floor, heading=np.array([0.0, 2.0, 0.0]))
+    # a camera rolled onto its side: its viewing axis, the more horizontal one, sets the heading
+    poses = np.eye(4)[None].copy()
+    poses[0, :3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]  # right axis along -y (vertical), looking along +x
+    np.testing.assert_allclose(camera_heading(poses, floor.up), [1, 0, 0])
+
+
+def test_choose_frame_follows_the_confidence_and_the_option():
+    weak = FloorEstimate(up=np.array([0.0, 0.0, 1.0]), height=0.0, tilt_deg=0.0, num_points=60, rms_m=0.01,
+                         support=CONFIDENT_FLOOR_SUPPORT / 2)
+    poses = np.eye(4)[None]
+    frame = choose_frame(weak, align_up=None, cam_to_world=poses)
+    assert not frame.aligned and frame.floor is weak and "below 0.2%" in frame.reason
+    np.testing.assert_array_equal(frame.transform, np.eye(4))
+    with pytest.raises(InputError, match=r"align_up: no confident floor to align to \(the floor plane holds"):
+        choose_frame(weak, align_up=True, cam_to_world=poses)
+    strong = dataclasses.replace(weak, support=CONFIDENT_FLOOR_SUPPORT)
+    assert choose_frame(strong, align_up=None, cam_to_world=poses).aligned
+    assert not choose_frame(strong, align_up=False, cam_to_world=poses).aligned
