@@ -4,7 +4,7 @@ One ``.rrd`` file, world z up, entities:
 
     world/instances      Points3D: target points coloured by instance (grey = none), class ids
     world/classes        Points3D: target points coloured by predicted class
-    world/boxes          Boxes3D: gravity-aligned oriented boxes of the instances scoring
+    world/boxes          Boxes3D: oriented boxes (standing on ``result.frame.up``) of the instances scoring
                          >= min_score, labelled "<label> <id> <score>", coloured as their points
     world/trajectory     LineStrips3D: the camera centres in frame order
     world/camera         Transform3D per frame (timeline "frame" = the frame id)
