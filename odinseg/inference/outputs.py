@@ -6,8 +6,8 @@ One scene's output folder::
                          red green blue, instance (id, 0 = none), label (label id)
     semantic.ply         points coloured by predicted class; same fields
     predictions.json     per instance: id, label, score, point count, centroid, axis-aligned
-                         and oriented 3D boxes standing on the up direction, the frame the model ran in
-                         (schema: docs/predictions.md)
+                         and oriented 3D boxes (standing on the up direction); the frame the
+                         model ran in (schema: docs/predictions.md)
     instances/<id>_<label>.ply   one point cloud per instance (OutputConfig.instance_plys)
     panoptic.txt         one panoptic value per target point (OutputConfig.panoptic)
     scannet/instance/    ScanNet benchmark instance files (<scene>.txt + pred_mask/)
