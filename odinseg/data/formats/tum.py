@@ -12,6 +12,7 @@ Follows the dataset's "File Formats" page and its tools (``associate.py``,
   stamp (translation linearly, rotation by slerp) between the two bracketing rows, if those
   are at most 0.1 s apart; other frames are dropped with a warning,
 - depth: 16-bit PNG, 5000 per metre, registered to the colour camera,
+- frame names: the colour file's stem (the benchmark's files are named by their stamps),
 - intrinsics: the benchmark's calibrated values for Freiburg 1 / 2 / 3, picked from the
   folder name (``freiburg1`` ...) unless ``intrinsics`` is given; like the benchmark's own
   point-cloud tool, the small radial distortion of Freiburg 1/2 is not undone.
@@ -165,7 +166,9 @@ def read(path: Path, options: ReadOptions) -> FrameStream:
     if not have_pose.all():
         warnings.warn(f"{truth_path}: {int((~have_pose).sum())} of {len(pairs)} frames lie outside the "
                       "ground-truth trajectory; dropped", stacklevel=3)
-    views = [{"pose": poses[k], "frame_id": k, "name": str(path / colors[i][1]), "depth_file": depths[j][1]}
+    # frame names: the colour files' stems (the benchmark names each image by its stamp)
+    views = [{"pose": poses[k], "frame_id": k, "name": str(path / colors[i][1]), "depth_file": depths[j][1],
+              "frame_name": Path(colors[i][1]).stem}
              for k, (i, j) in enumerate(pairs) if have_pose[k]][:: options.frame_stride]
 
     def loaded():
