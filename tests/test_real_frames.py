@@ -233,8 +233,7 @@ def test_sun_frame_depth_is_the_decoded_original():
     assert 0.15 < np.mean(depth == 0) < 0.25
 
 
-@pytest.mark.parametrize("capture", [TUM_CAPTURE, pytest.param(SUN_CAPTURE, marks=pytest.mark.slow)],
-                         ids=["tum", "sun"])
+@pytest.mark.parametrize("capture", [TUM_CAPTURE, SUN_CAPTURE], ids=["tum", "sun"])
 def test_segment_3d_on_a_real_frame_at_native_size(tmp_path, capsys, capture):
     out = run_segment(capture, tmp_path / "out")
     printed = capsys.readouterr().out
