@@ -41,7 +41,7 @@ def test_depth_noise_ignores_holes_and_steps():
     rng = np.random.default_rng(1)
     depth = 2.5 + rng.normal(0, 0.003, (H, W))
     depth[:, ::7] = 0.0  # holes break the triples
-    depth[:, 300:] += 0.4  # a step: one residual of 0.2 m, left out by max_jump
+    depth[:, 300:] += 0.4  # a step: residuals of 0.2 m, left out by max_jump
     assert depth_noise_by_range(depth)["2-3"] == pytest.approx(0.003, rel=0.05)
 
 
@@ -87,3 +87,53 @@ def test_frame_statistics_names_every_statistic_and_refuses_wrong_shapes():
             "depth_noise_1-2m"} <= set(stats)
     with pytest.raises(ValueError, match=r"rgb: expected \[H,W,3\]"):
         rms_contrast(rgb[..., 0])
+
+
+def test_depth_noise_of_stepped_depth_counts_the_steps():
+    # a sensor quantising in 1 cm steps (as Kinect's disparity does at 2-3 m): a median of the
+    # residuals would be 0 on the flat runs; the rms sees noise and steps, sqrt(s^2 + q^2/12)
+    rng = np.random.default_rng(4)
+    plane = 2.2 + 0.0003 * np.arange(W)[None, :] + 0.0011 * np.arange(H)[:, None]
+    stepped = np.round((plane + rng.normal(0, 0.002, (H, W))) / 0.01) * 0.01
+    assert depth_noise_by_range(stepped)["2-3"] == pytest.approx(math.sqrt(0.002 ** 2 + 0.01 ** 2 / 12), rel=0.1)
+
+
+# ----------------------------------------------------------------------------- the projector shadow
+
+
+def test_projector_shadow_equals_a_ray_cast_behind_a_near_box():
+    from odinseg.data.synthetic.sensor import projector_shadow
+
+    fx, cx, baseline = 525.0, 319.5, 0.075
+    depth = np.full((H, W), 3.0)  # a wall at 3 m ...
+    depth[100:300, 300:400] = 1.0  # ... and the front face of a box at 1 m
+    shadow = projector_shadow(depth, fx, baseline)
+    # reference: the segment from the projector (baseline, 0, 0) to each wall point crosses
+    # z = 1 m at x = b + (X - b) / 3; it is blocked when that lies on the box's face
+    u = np.arange(W)
+    x_wall = (u - cx) * 3.0 / fx
+    x_cross = baseline + (x_wall - baseline) / 3.0
+    face = ((299.5 - cx) / fx, (399.5 - cx) / fx)  # the face's extent at 1 m (pixel edges)
+    blocked = (x_cross > face[0]) & (x_cross < face[1]) & ((u < 300) | (u >= 400))
+    np.testing.assert_array_equal(shadow[200], blocked)
+    # fx b (1/1 - 1/3) = 26.25 px wide, on the box's left only; no shadow on rows without the box
+    assert blocked.sum() == 26 and blocked[274:300].all()
+    assert not shadow[:100].any() and not shadow[300:].any()
+
+
+def test_projector_shadow_switch_adds_holes_and_only_removes_readings():
+    from odinseg.data.synthetic import LayoutConfig, SensorConfig, SynthConfig
+    from odinseg.data.synthetic.generator import generate
+
+    def scene(baseline):
+        sensor = SensorConfig.clean()
+        sensor.projector_baseline_m = baseline
+        config = SynthConfig(num_frames=4, height=96, width=128, sensor=sensor,
+                             layout=LayoutConfig(room_size=(3.0, 4.0), min_objects=6, max_objects=10))
+        return generate(2, 5, config).scene.depth.numpy()
+
+    plain, shadowed = scene(0.0), scene(0.075)
+    kept = shadowed > 0
+    np.testing.assert_array_equal(shadowed[kept], plain[kept])
+    holes = [depth_hole_fraction(d) for d in (plain, shadowed)]
+    assert holes[1] > holes[0] + 0.005  # the statistic the switch moves

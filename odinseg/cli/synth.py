@@ -68,6 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clean", action="store_true", help="perfect sensor: every effect below off")
     for flag, what, *_ in _SENSOR_FLAGS:
         parser.add_argument(flag, action="store_true", help=f"turn off {what}")
+    parser.add_argument("--projector-shadow", type=float, default=0.0, metavar="B",
+                        help="structured-light shadows: no depth where a projector B metres to the camera's "
+                             "right cannot reach (Kinect v1: 0.075; default 0, off)")
     parser.add_argument("--stats", action="store_true",
                         help="also write DIR/synth_stats.json with each scene's calibration numbers")
     parser.add_argument("--overwrite", action="store_true", help="replace scene folders that exist")
@@ -83,6 +86,12 @@ def config_from_args(args: argparse.Namespace):
         if getattr(args, flag.lstrip("-").replace("-", "_")):
             for name, value in settings:
                 setattr(sensor, name, value)
+    from odinseg.errors import InputError
+
+    shadow = float(getattr(args, "projector_shadow", 0.0))
+    if not shadow >= 0:
+        raise InputError(f"--projector-shadow: expected a baseline in metres >= 0, got {shadow}")
+    sensor.projector_baseline_m = shadow
     from odinseg.data.synthetic.apartment import ApartmentConfig
 
     family = getattr(args, "family", "room")

@@ -165,7 +165,7 @@ def generate(index: int, seed: int, config: SynthConfig | None = None, progress=
             for v, view in enumerate(views, start):
                 rgb[v] = sensor_color(view.radiance, float(exposure[v]), balance[v],
                                       config.sensor.color_noise, rng_color)
-                depth[v] = sensor_depth(view.depth, view.incidence, rng_depth, config.sensor)
+                depth[v] = sensor_depth(view.depth, view.incidence, rng_depth, config.sensor, fx=float(K[0, 0]))
                 semantic[v], instance[v] = view.semantic, view.instance
                 if progress is not None:
                     progress(1)

@@ -7,9 +7,10 @@ by the gap they close (docs/synthetic.md, "Realism").
 - ``depth_hole_fraction``: pixels without a depth reading (0 or non-finite).
 - ``depth_noise_by_range``: the axial noise of depth against range. The estimator is the
   second difference along rows, r = d(u) - (d(u-1) + d(u+1)) / 2, on smooth runs (three valid
-  readings, |r| under ``max_jump``); on a plane seen with independent noise of std s per pixel,
-  std(r) = s * sqrt(3/2), so s = 1.4826 MAD(r) / sqrt(3/2) (the MAD keeps the estimate robust
-  to the surface's own curvature and to edges left below ``max_jump``).
+  readings, |r| under ``max_jump``, which leaves depth edges out); on a plane seen with
+  independent noise of std s per pixel, rms(r) = s * sqrt(3/2), so s = rms(r) / sqrt(3/2). An
+  rms, not a median: real sensors quantise depth in steps (Kinect's disparity), and a median
+  of such residuals is 0 on every flat run between steps.
 - ``rms_contrast``: std of luminance (Rec. 601 weights) over 255.
 - ``mean_saturation``: mean HSV saturation, (max - min) / max per pixel (0 for black).
 - ``edge_density``: the fraction of pixels on Canny edges (OpenCV, thresholds 50/150 on 8-bit
@@ -22,7 +23,6 @@ from __future__ import annotations
 import numpy as np
 
 RANGE_BINS = (0.5, 1.0, 2.0, 3.0, 5.0)  # metres: bins [0.5,1), [1,2), [2,3), [3,5)
-_MAD_TO_STD = 1.4826
 _LUMA = np.array([0.299, 0.587, 0.114])
 
 
@@ -38,7 +38,7 @@ def depth_hole_fraction(depth: np.ndarray) -> float:
     return float((~(np.isfinite(depth) & (depth > 0))).mean())
 
 
-def depth_noise_by_range(depth: np.ndarray, bins: tuple[float, ...] = RANGE_BINS, max_jump: float = 0.02,
+def depth_noise_by_range(depth: np.ndarray, bins: tuple[float, ...] = RANGE_BINS, max_jump: float = 0.04,
                          min_samples: int = 200) -> dict[str, float]:
     """depth: [H,W] metres. Returns {"a-b": noise std in metres} for each range bin [a, b) with
     at least ``min_samples`` smooth samples (see the module docstring), NaN otherwise."""
@@ -53,8 +53,7 @@ def depth_noise_by_range(depth: np.ndarray, bins: tuple[float, ...] = RANGE_BINS
         if chosen.size < min_samples:
             out[key] = float("nan")
             continue
-        mad = np.median(np.abs(chosen - np.median(chosen)))
-        out[key] = float(_MAD_TO_STD * mad / np.sqrt(1.5))
+        out[key] = float(np.sqrt(np.mean(chosen ** 2) / 1.5))
     return out
 
 

@@ -5,7 +5,9 @@ False; ``SensorConfig.clean()`` turns all off). Depth: axial noise growing with 
 (Kinect-style ``sigma = 0.0012 + 0.0019 (z - 0.4)^2`` m, Nguyen et al. 2012, times
 ``depth_noise``), no reading at grazing incidence, at depth discontinuities (with probability
 ``edge_dropout``), in random blobs (``dropout`` of the pixels) and outside the range, then
-millimetre quantisation. Colour: per-frame exposure and white balance drifting smoothly along
+millimetre quantisation; optionally (``projector_baseline_m`` > 0, off by default so that the
+benchmark's recorded scenes stay as they are) the shadow a structured-light projector beside the
+camera casts behind every near edge, where a Kinect reads nothing. Colour: per-frame exposure and white balance drifting smoothly along
 the scan (auto-exposure), gamma 2.2, per-pixel noise. Poses: the written poses carry a small
 per-frame error and a drift that accumulates along the scan.
 """
@@ -29,6 +31,7 @@ class SensorConfig:
     edge_dropout: float = 0.5
     dropout: float = 0.005
     depth_range: tuple[float, float] | None = (0.2, 10.0)
+    projector_baseline_m: float = 0.0  # Kinect v1: 0.075 (projector 7.5 cm to the camera's +x)
     quantize_depth: bool = True
     color_noise: float = 2.0
     exposure_jitter: float = 0.12
@@ -42,7 +45,7 @@ class SensorConfig:
     def clean(cls) -> SensorConfig:
         """A perfect sensor: exact depth (still millimetre-quantised), colour and poses."""
         return cls(depth_noise=0.0, grazing_angle_deg=90.0, edge_dropout=0.0, dropout=0.0,
-                   depth_range=None, quantize_depth=True, color_noise=0.0, exposure_jitter=0.0,
+                   depth_range=None, projector_baseline_m=0.0, quantize_depth=True, color_noise=0.0, exposure_jitter=0.0,
                    white_balance_jitter=0.0, pose_noise_m=0.0, pose_noise_deg=0.0,
                    pose_drift_m=0.0, pose_drift_deg=0.0)
 
@@ -83,11 +86,32 @@ def quantize_mm(depth: np.ndarray) -> np.ndarray:
     return (np.round(depth * 1000.0).astype(np.float32) / np.float32(1000.0)).astype(np.float32)
 
 
+def projector_shadow(depth: np.ndarray, fx: float, baseline_m: float) -> np.ndarray:
+    """[H,W] bool: pixels a projector at ``baseline_m`` along the camera's +x does not light.
+
+    depth: exact z-depth [H,W] metres (0 = no surface); fx: focal length in pixels. A pixel at
+    column u and depth z sits at u - fx b / z in the (rectified) projector image; it is lit only
+    if no pixel to its right, between it and the projector, sits at a smaller projector column
+    (that surface blocks the projector's ray). Scanning each row from the right with a running
+    minimum finds those: the structured-light shadow left of every near edge, fx b (1/z_far -
+    1/z_near) pixels wide.
+    """
+    h, w = depth.shape
+    surface = depth > 0
+    column = np.where(surface, np.arange(w, dtype=np.float64)[None, :] - fx * baseline_m /
+                      np.where(surface, depth, 1.0), np.inf)
+    # smallest projector column strictly to the right of each pixel
+    right_min = np.minimum.accumulate(column[:, ::-1], axis=1)[:, ::-1]
+    blocker = np.concatenate([right_min[:, 1:], np.full((h, 1), np.inf)], axis=1)
+    return surface & (blocker < column - 1e-9)
+
+
 def sensor_depth(depth: np.ndarray, incidence: np.ndarray, rng: np.random.Generator,
-                 config: SensorConfig) -> np.ndarray:
+                 config: SensorConfig, fx: float | None = None) -> np.ndarray:
     """Exact z-depth [H,W] (0 = no surface) -> sensor depth float32 [H,W] (0 = no reading).
 
-    incidence: |cos| between each pixel's ray and the surface normal [H,W].
+    incidence: |cos| between each pixel's ray and the surface normal [H,W]; fx: the focal
+    length in pixels (needed for the projector shadow, ``config.projector_baseline_m`` > 0).
     """
     import cv2
 
@@ -113,6 +137,10 @@ def sensor_depth(depth: np.ndarray, incidence: np.ndarray, rng: np.random.Genera
         field = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
         kth = int(config.dropout * (field.size - 1))
         valid &= field > np.partition(field.ravel(), kth)[kth]
+    if config.projector_baseline_m > 0:
+        if fx is None:
+            raise ValueError("sensor_depth: the projector shadow needs fx (the focal length in pixels)")
+        valid &= ~projector_shadow(depth, fx, config.projector_baseline_m)
     if config.depth_range is not None:
         valid &= (out >= config.depth_range[0]) & (out <= config.depth_range[1])
     valid &= out > 0
