@@ -36,13 +36,18 @@ def _check_logits(class_logits: torch.Tensor, mask_logits: torch.Tensor) -> None
             raise InputError(f"{name}: expected finite values, got NaN/inf")
 
 
+def _at_least_float32(x: torch.Tensor) -> torch.Tensor:
+    """Half and bfloat16 logits in float32 for scoring; float32 and float64 stay as they are."""
+    return x.to(torch.promote_types(x.dtype, torch.float32))
+
+
 def _class_probabilities(class_logits: torch.Tensor, ignore_classes: Sequence[int]) -> torch.Tensor:
     """Softmax over C+1, no-object column dropped: [Q,C]; ignored columns are validated."""
     num_classes = class_logits.shape[1] - 1
     for c in ignore_classes:
         if not 0 <= int(c) < num_classes:
             raise InputError(f"ignore_classes: expected model class indices in [0, {num_classes}), got {c}")
-    return class_logits.float().softmax(-1)[:, :-1]
+    return _at_least_float32(class_logits).softmax(-1)[:, :-1]
 
 
 def instances_from_logits(
@@ -57,8 +62,8 @@ def instances_from_logits(
     class_logits: [Q,C+1] (last column = no object); mask_logits: [Q,T].
     topk: how many (query, class) pairs to keep (default Q, at most the number of scored pairs).
     ignore_classes: model class indices that never become instances.
-    Returns masks bool [K,T], classes [K] int64 (model class index), scores [K] float32, in
-    descending order of class probability (ties: lower query, then lower class first).
+    Returns masks bool [K,T], classes [K] int64 (model class index), scores [K] float32 (float64
+    for float64 logits), in descending order of class probability (ties: lower query, then lower class first).
     """
     _check_logits(class_logits, mask_logits)
     probs = _class_probabilities(class_logits, ignore_classes)  # [Q,C]
@@ -77,9 +82,9 @@ def instances_from_logits(
     query = order // kept_classes.numel()
     classes = kept_classes[order % kept_classes.numel()]
     class_scores = flat[order]
-    logits = mask_logits[query].float()  # [K,T]
+    logits = _at_least_float32(mask_logits[query])  # [K,T]
     masks = logits > 0
-    mask_scores = (logits.sigmoid() * masks).sum(1) / (masks.sum(1) + 1e-6)
+    mask_scores = (logits.sigmoid() * masks).sum(1) / (masks.sum(1).to(logits.dtype) + 1e-6)
     return masks, classes, class_scores * mask_scores
 
 
@@ -94,8 +99,8 @@ def image_mask_logits(mask_logits: torch.Tensor, padded_hw: Sequence[int], image
 def semantic_scores(class_logits: torch.Tensor, mask_logits: torch.Tensor) -> torch.Tensor:
     """Per-class semantic scores [C,T] = sum_q p(q, c) * sigmoid(m_q) (no-object dropped).
     class_logits: [Q,C+1]; mask_logits: [Q,T]."""
-    probs = class_logits.float().softmax(-1)[:, :-1]  # [Q,C]
-    return torch.einsum("qc,qt->ct", probs, mask_logits.float().sigmoid())
+    probs = _at_least_float32(class_logits).softmax(-1)[:, :-1]  # [Q,C]
+    return torch.einsum("qc,qt->ct", probs, _at_least_float32(mask_logits).sigmoid())
 
 
 def semantic_from_logits(
