@@ -5,12 +5,14 @@ an empty view and a padded size, and in 2D mode on one padded image. The same we
 through our ``convert-weights`` path (``odinseg.checkpoint.convert_checkpoint``: odin_r50, ScanNet-20,
 ODIN's class order, official token mode set automatically) and our model must reproduce, in
 fp32, the class logits and mask logits of all 10 decoder outputs (max abs difference <= 1e-4)
-and the official final instances (masks, classes exactly; scores <= 1e-4) and semantics, both
-from the post-processing functions and from the public ``Segmenter``.
+and the official final instances (masks, classes exactly; scores <= 2e-4) and semantics, both
+from the post-processing functions and from the public ``Segmenter``; and in fp64 the class
+logits and final mask logits of the official model run again in float64, to 1e-9 relative.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -23,7 +25,16 @@ from odinseg.model.postprocess import image_mask_logits, instances_from_logits, 
 from tests.official_weights import official_state
 
 FIXTURES = Path(__file__).parent / "fixtures"
+# fp32 max abs difference; measured spread (tests/fixtures/README.md): official fp32 reruns on
+# two CPUs differ by <= 3.4e-5 on mask logits (values up to 16), the official fp32 run from its
+# fp64 run by <= 3.1e-5; ours from official fp32 by <= 2.5e-5
 TOL = 1e-4
+# fp64 (odin_official_e2e_float64.safetensors, the official model run again in float64): max
+# abs difference over the tensor's largest magnitude; measured <= 4e-15, except the 3D mask
+# logits per target point (2.0e-7, a float32-sized rounding in the 3D mask-feature path that
+# is not located yet, tests/fixtures/README.md)
+FLOAT64_REL = 1e-9
+FLOAT64_REL_3D_MASKS = 1e-6
 # an instance score averages sigmoids over its mask, so it carries the logits' error and the
 # pixels at the threshold: 1.06e-4 measured on a second x86_64 CPU (2D, a 0.11 score)
 SCORE_TOL = 2e-4
@@ -216,3 +227,34 @@ def test_segmenter_gives_the_official_instances(official, converted, ours_2d):
     assert_same_instances(image.label_ids, image.masks.flatten(1), image.scores,
                           label_of_row[tensors["2d.instances.classes"]], tensors["2d.instances.masks"].bool().flatten(1),
                           tensors["2d.instances.scores"], near_zero(logits.flatten(1)))
+
+
+def test_float64_run_matches_the_official_float64_run(official, converted, rows):
+    """Our converted model in float64 against the official model run in float64 (every module,
+    input and shim in double): class logits of all 10 outputs and the final mask logits, 3D and
+    2D, to FLOAT64_REL of each tensor's largest magnitude (3D masks: FLOAT64_REL_3D_MASKS)."""
+    import copy
+
+    from safetensors.torch import load_file
+
+    tensors, _, _ = official
+    reference = load_file(str(FIXTURES / "odin_official_e2e_float64.safetensors"))
+    model = copy.deepcopy(converted[0]).double()
+    batch = scene_batch(tensors)
+    batch = dataclasses.replace(batch, depth=batch.depth.double(), intrinsics=batch.intrinsics.double(),
+                                cam_to_world=batch.cam_to_world.double(), points=batch.points.double())
+    with torch.no_grad():
+        out_3d = model(batch)
+        out_2d = model(ImageBatch(rgb=tensors["2d.rgb"][None]))
+
+    def relative(actual, expected):
+        assert actual.dtype == expected.dtype == torch.float64
+        return ((actual - expected).abs().max() / expected.abs().max()).item()
+
+    for out, name in ((out_3d, "3d"), (out_2d, "2d")):
+        class_logits, expected = out.class_logits[:, 0], reference[f"{name}.class_logits"]
+        assert relative(class_logits[..., :-1], expected[..., rows]) <= FLOAT64_REL, name
+        assert relative(class_logits[..., -1], expected[..., -1]) <= FLOAT64_REL, name
+    assert relative(out_2d.mask_logits[-1, 0], reference["2d.final_mask_logits"]) <= FLOAT64_REL
+    expected = reference["3d.final_segment_mask_logits"][:, reference["3d.point_to_segment"]]
+    assert relative(out_3d.mask_logits[0][-1][:, out_3d.point_to_token[0]], expected) <= FLOAT64_REL_3D_MASKS

@@ -62,15 +62,16 @@ def sine_position_encoding_2d(
     """DETR / Mask2Former normalised sine encoding -> [B,dim,H,W] (first half y, second x).
 
     Row i has y = (i + 1) / H * 2*pi (x likewise); channel pairs (2k, 2k+1) hold
-    sin / cos of y / temperature^(2k/(dim/2)).
+    sin / cos of y / temperature^(2k/(dim/2)). Computed in float32, or float64 for float64.
     """
     if dim % 4:
         raise InputError(f"sine position encoding: dim must be a multiple of 4, got {dim}")
     half = dim // 2
     eps = 1e-6
-    y = torch.arange(1, height + 1, device=device, dtype=torch.float32) / (height + eps)
-    x = torch.arange(1, width + 1, device=device, dtype=torch.float32) / (width + eps)
-    index = torch.arange(half, device=device, dtype=torch.float32)
+    work = torch.promote_types(dtype, torch.float32)
+    y = torch.arange(1, height + 1, device=device, dtype=work) / (height + eps)
+    x = torch.arange(1, width + 1, device=device, dtype=work) / (width + eps)
+    index = torch.arange(half, device=device, dtype=work)
     frequencies = temperature ** (2 * torch.div(index, 2, rounding_mode="floor") / half)
 
     def encode(positions: torch.Tensor) -> torch.Tensor:  # [n] -> [n, half]
@@ -210,11 +211,11 @@ class PixelDecoder(nn.Module):
                 B, _, h, w = feat.shape
                 spatial_shapes.append((h, w))
                 srcs.append(self.input_proj[name](feat).flatten(2).transpose(1, 2))  # [B,hw,d]
-                level_pos = sine_position_encoding_2d(B, h, w, self.cfg.dim, device=device)
+                level_pos = sine_position_encoding_2d(B, h, w, self.cfg.dim, device=device, dtype=feat.dtype)
                 pos.append(level_pos.flatten(2).transpose(1, 2) + self.level_embed[level])
             src = torch.cat(srcs, 1)  # [B,S,d]
             pos_flat = torch.cat(pos, 1)
-            reference = encoder_reference_points(spatial_shapes, device=device)  # [S,2]
+            reference = encoder_reference_points(spatial_shapes, device=device, dtype=src.dtype)  # [S,2]
             reference = reference[None, :, None, :].expand(B, -1, len(ENCODER_LEVELS), -1)
             for layer in self.encoder:
                 src = layer(src, pos_flat, reference, spatial_shapes)
