@@ -79,12 +79,9 @@ def official(request):
     return {**cast, **outputs}, meta64
 
 
-@pytest.fixture(scope="module")
-def ours(official):
-    """Our model in official token mode with the official weights converted into it, and the
-    scene's voxel levels."""
-    tensors, meta = official
-    dtype = tensors["backbone_res4.output"].dtype
+def converted_model(tensors, dtype: torch.dtype) -> ODIN:
+    """odin_tiny(dim=32) in official token mode with the fixture's official weights converted
+    into it (convert_odin), in ``dtype`` (the weights are float32 values in both precisions)."""
     config = odin_tiny(num_classes=5, dim=32)
     config.token_mode = "official"
     config.decoder = dataclasses.replace(config.decoder, num_queries=6, layers=3, ffn_dim=64)
@@ -95,7 +92,15 @@ def ours(official):
     assert not report.unexpected and not report.mismatched, report.summary()
     assert len(state) == len(source)  # every official key landed in our model
     model.load_state_dict({**model.state_dict(), **state})
-    model.to(dtype)  # the weights are float32 values in both precisions
+    return model.to(dtype)
+
+
+@pytest.fixture(scope="module")
+def ours(official):
+    """Our model in official token mode with the official weights converted into it, and the
+    scene's voxel levels."""
+    tensors, meta = official
+    model = converted_model(tensors, tensors["backbone_res4.output"].dtype)
     depth = tensors["scene.depth_mm"] / 1000
     views, height, width = depth.shape
     batch = SceneBatch(rgb=torch.zeros(views, 3, height, width, dtype=torch.uint8), depth=depth,
