@@ -80,3 +80,20 @@ def feature_maps(stride: int, seed: int) -> torch.Tensor:
     gen = torch.Generator().manual_seed(seed)
     shape = (3, DIM, PADDED[0] // stride, PADDED[1] // stride)
     return torch.randn(shape, generator=gen).half().float()
+
+
+# the default ScanNet camera at 480x640 (the official get_scannet_intrinsic's matrix)
+SCANNET_K = ((577.871, 0.0, 319.5), (0.0, 577.871, 239.5), (0.0, 0.0, 1.0))
+
+
+def scannet_frame(seed: int = 11) -> tuple[torch.Tensor, torch.Tensor]:
+    """A real-size ScanNet frame for the official mapper's resize: (rgb [480,640,3] uint8, depth
+    [480,640] float32 whole millimetres, 0 = hole): smooth colour with texture and a wavy depth."""
+    gen = torch.Generator().manual_seed(seed)
+    u = torch.arange(640, dtype=torch.float32)[None].expand(480, 640)
+    r = torch.arange(480, dtype=torch.float32)[:, None].expand(480, 640)
+    base = torch.stack([128 + 80 * torch.sin(u / 31 + c) * torch.cos(r / 17 - c) for c in range(3)], -1)
+    rgb = (base + 40 * torch.rand(480, 640, 3, generator=gen)).clamp(0, 255).to(torch.uint8)
+    depth = torch.round((1.5 + 0.4 * torch.sin(u / 50) + 0.001 * r + 0.05 * torch.rand(480, 640, generator=gen)) * 1000)
+    depth[100:140, 200:260] = 0
+    return rgb, depth
