@@ -19,6 +19,8 @@ mapper pads its 240x320 test frames):
 In both planes the principal point (158, 118) and the pose keep every ``xyz / voxel_size``
 at least 1/1024 from a rounding boundary, so voxel keys cannot depend on the precision.
 Feature maps are seeded normal draws rounded to float16 values (exact in float32 and float64).
+Depth and colour are computed in float64 before rounding to whole millimetres / uint8, so
+another CPU's float32 rounding cannot move a value across a rounding boundary.
 """
 
 from __future__ import annotations
@@ -44,10 +46,10 @@ def real_size_scene(seed: int = 7) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     pose[:3, :3] = torch.tensor([[math.cos(angle), 0, math.sin(angle)], [0, 1, 0],
                                  [-math.sin(angle), 0, math.cos(angle)]])
     pose[:3, 3] = torch.tensor([1.1, -0.4, 0.8])
-    u = torch.arange(W, dtype=torch.float32)[None].expand(H, W)
-    r = torch.arange(H, dtype=torch.float32)[:, None].expand(H, W)
-    depth = 1.2 + 0.003 * u + 0.002 * r + 0.25 * torch.sin(u / 23) + 0.02 * torch.rand(H, W, generator=gen)
-    depth = torch.round(depth * 1000)
+    u = torch.arange(W, dtype=torch.float64)[None].expand(H, W)
+    r = torch.arange(H, dtype=torch.float64)[:, None].expand(H, W)
+    depth = 1.2 + 0.003 * u + 0.002 * r + 0.25 * torch.sin(u / 23) + 0.02 * torch.rand(H, W, generator=gen, dtype=torch.float64)
+    depth = torch.round(depth * 1000).float()
     depth[60:90, 100:150] = 0
     depth[170] = 0
     return depth[None], K, pose[None]
@@ -90,10 +92,11 @@ def scannet_frame(seed: int = 11) -> tuple[torch.Tensor, torch.Tensor]:
     """A real-size ScanNet frame for the official mapper's resize: (rgb [480,640,3] uint8, depth
     [480,640] float32 whole millimetres, 0 = hole): smooth colour with texture and a wavy depth."""
     gen = torch.Generator().manual_seed(seed)
-    u = torch.arange(640, dtype=torch.float32)[None].expand(480, 640)
-    r = torch.arange(480, dtype=torch.float32)[:, None].expand(480, 640)
+    u = torch.arange(640, dtype=torch.float64)[None].expand(480, 640)
+    r = torch.arange(480, dtype=torch.float64)[:, None].expand(480, 640)
     base = torch.stack([128 + 80 * torch.sin(u / 31 + c) * torch.cos(r / 17 - c) for c in range(3)], -1)
-    rgb = (base + 40 * torch.rand(480, 640, 3, generator=gen)).clamp(0, 255).to(torch.uint8)
-    depth = torch.round((1.5 + 0.4 * torch.sin(u / 50) + 0.001 * r + 0.05 * torch.rand(480, 640, generator=gen)) * 1000)
+    rgb = (base + 40 * torch.rand(480, 640, 3, generator=gen, dtype=torch.float64)).clamp(0, 255).to(torch.uint8)
+    noise = 0.05 * torch.rand(480, 640, generator=gen, dtype=torch.float64)
+    depth = torch.round((1.5 + 0.4 * torch.sin(u / 50) + 0.001 * r + noise) * 1000).float()
     depth[100:140, 200:260] = 0
     return rgb, depth

@@ -11,7 +11,7 @@ it, must give:
   the (k+1)-th, the official fill on the short levels (the scene's own first voxel, in a
   batch: not the batch's), and where it ties the same distances (the official heap then
   keeps other tied voxels than our lowest indices; docs/geometry.md);
-- the pixel decoder's stride-8 CrossViewPAnet on the batch at stride 8 (1192 + 1201 + 21
+- the pixel decoder's stride-8 CrossViewPAnet on the batch at stride 8 (1190 + 1201 + 21
   voxels) and at stride 32 (80 + 80 + 4 voxels), at every stored voxel whose neighbour set is
   the official one, to the bounds of tests/test_official_parity.py (float32 3e-5 abs,
   float64 1e-9 relative).

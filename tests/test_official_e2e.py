@@ -12,7 +12,6 @@ logits and final mask logits of the official model run again in float64, to 1e-9
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -30,11 +29,8 @@ FIXTURES = Path(__file__).parent / "fixtures"
 # fp64 run by <= 3.1e-5; ours from official fp32 by <= 2.5e-5
 TOL = 1e-4
 # fp64 (odin_official_e2e_float64.safetensors, the official model run again in float64): max
-# abs difference over the tensor's largest magnitude; measured <= 4e-15, except the 3D mask
-# logits per target point (2.0e-7, a float32-sized rounding in the 3D mask-feature path that
-# is not located yet, tests/fixtures/README.md)
+# abs difference over the tensor's largest magnitude
 FLOAT64_REL = 1e-9
-FLOAT64_REL_3D_MASKS = 1e-6
 # an instance score averages sigmoids over its mask, so it carries the logits' error and the
 # pixels at the threshold: 1.06e-4 measured on a second x86_64 CPU (2D, a 0.11 score)
 SCORE_TOL = 2e-4
@@ -232,20 +228,18 @@ def test_segmenter_gives_the_official_instances(official, converted, ours_2d):
 def test_float64_run_matches_the_official_float64_run(official, converted, rows):
     """Our converted model in float64 against the official model run in float64 (every module,
     input and shim in double): class logits of all 10 outputs and the final mask logits, 3D and
-    2D, to FLOAT64_REL of each tensor's largest magnitude (3D masks: FLOAT64_REL_3D_MASKS)."""
+    2D, to FLOAT64_REL of each tensor's largest magnitude (the run's own inputs: its float32
+    arithmetic made the points and poses, and another CPU may round them differently)."""
     import copy
 
     from safetensors.torch import load_file
 
-    tensors, _, _ = official
-    reference = load_file(str(FIXTURES / "odin_official_e2e_float64.safetensors"))
+    reference = load_file(str(FIXTURES / "odin_official_e2e_float64.safetensors"))  # with its run's inputs
     model = copy.deepcopy(converted[0]).double()
-    batch = scene_batch(tensors)
-    batch = dataclasses.replace(batch, depth=batch.depth.double(), intrinsics=batch.intrinsics.double(),
-                                cam_to_world=batch.cam_to_world.double(), points=batch.points.double())
+    batch = scene_batch({**reference, "scene.depth_mm": reference["scene.depth_mm"].double()})
     with torch.no_grad():
         out_3d = model(batch)
-        out_2d = model(ImageBatch(rgb=tensors["2d.rgb"][None]))
+        out_2d = model(ImageBatch(rgb=reference["2d.rgb"][None]))
 
     def relative(actual, expected):
         assert actual.dtype == expected.dtype == torch.float64
@@ -257,4 +251,4 @@ def test_float64_run_matches_the_official_float64_run(official, converted, rows)
         assert relative(class_logits[..., -1], expected[..., -1]) <= FLOAT64_REL, name
     assert relative(out_2d.mask_logits[-1, 0], reference["2d.final_mask_logits"]) <= FLOAT64_REL
     expected = reference["3d.final_segment_mask_logits"][:, reference["3d.point_to_segment"]]
-    assert relative(out_3d.mask_logits[0][-1][:, out_3d.point_to_token[0]], expected) <= FLOAT64_REL_3D_MASKS
+    assert relative(out_3d.mask_logits[0][-1][:, out_3d.point_to_token[0]], expected) <= FLOAT64_REL
