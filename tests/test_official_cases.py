@@ -24,7 +24,6 @@ from pathlib import Path
 import pytest
 import torch
 
-from odinseg.geometry import knn
 from odinseg.model import convert
 from odinseg.model.batch import SceneBatch
 from tests import official_cases as cases
