@@ -137,3 +137,38 @@ def test_projector_shadow_switch_adds_holes_and_only_removes_readings():
     np.testing.assert_array_equal(shadowed[kept], plain[kept])
     holes = [depth_hole_fraction(d) for d in (plain, shadowed)]
     assert holes[1] > holes[0] + 0.005  # the statistic the switch moves
+
+
+def test_registration_border_blanks_exactly_its_bands():
+    from odinseg.data.synthetic.sensor import KINECT_REGISTRATION_BORDER, SensorConfig, border_mask, sensor_depth
+
+    mask = border_mask((H, W), KINECT_REGISTRATION_BORDER)
+    expected = np.zeros((H, W), bool)
+    expected[:, :6], expected[:, W - 34:], expected[:12], expected[H - 8:] = True, True, True, True
+    np.testing.assert_array_equal(mask, expected)  # 6 / 34.5 -> 34 / 11.5 -> 12 / 8.5 -> 8 pixels
+    assert not border_mask((H, W), (0.0, 0.0, 0.0, 0.0)).any()
+    sensor = SensorConfig.clean()
+    sensor.registration_border = KINECT_REGISTRATION_BORDER
+    depth = np.full((H, W), 2.0)
+    out = sensor_depth(depth, np.ones((H, W)), np.random.default_rng(0), sensor)
+    np.testing.assert_array_equal(out == 0, expected)
+    assert depth_hole_fraction(out) == pytest.approx(expected.mean())
+
+
+def test_synth_cli_realism_switches():
+    import argparse
+
+    from odinseg.cli import synth
+    from odinseg.data.synthetic.sensor import KINECT_REGISTRATION_BORDER
+    from odinseg.errors import InputError
+
+    parser = argparse.ArgumentParser()
+    synth.add_arguments(parser)
+    config = synth.config_from_args(parser.parse_args(["--out", "x", "--projector-shadow", "0.075",
+                                                       "--registration-border"]))
+    assert config.sensor.projector_baseline_m == 0.075
+    assert config.sensor.registration_border == KINECT_REGISTRATION_BORDER
+    default = synth.config_from_args(parser.parse_args(["--out", "x"]))
+    assert default.sensor.projector_baseline_m == 0.0 and default.sensor.registration_border is None
+    with pytest.raises(InputError, match="--projector-shadow: expected a baseline in metres >= 0"):
+        synth.config_from_args(parser.parse_args(["--out", "x", "--projector-shadow", "-1"]))

@@ -71,6 +71,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--projector-shadow", type=float, default=0.0, metavar="B",
                         help="structured-light shadows: no depth where a projector B metres to the camera's "
                              "right cannot reach (Kinect v1: 0.075; default 0, off)")
+    parser.add_argument("--registration-border", action="store_true",
+                        help="no depth in the bands at the frame's edges, as Kinect depth registered to colour "
+                             "(measured on the real frames in tests/fixtures; default off)")
     parser.add_argument("--stats", action="store_true",
                         help="also write DIR/synth_stats.json with each scene's calibration numbers")
     parser.add_argument("--overwrite", action="store_true", help="replace scene folders that exist")
@@ -92,6 +95,10 @@ def config_from_args(args: argparse.Namespace):
     if not shadow >= 0:
         raise InputError(f"--projector-shadow: expected a baseline in metres >= 0, got {shadow}")
     sensor.projector_baseline_m = shadow
+    if getattr(args, "registration_border", False):
+        from odinseg.data.synthetic.sensor import KINECT_REGISTRATION_BORDER
+
+        sensor.registration_border = KINECT_REGISTRATION_BORDER
     from odinseg.data.synthetic.apartment import ApartmentConfig
 
     family = getattr(args, "family", "room")

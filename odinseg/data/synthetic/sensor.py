@@ -7,7 +7,9 @@ False; ``SensorConfig.clean()`` turns all off). Depth: axial noise growing with 
 ``edge_dropout``), in random blobs (``dropout`` of the pixels) and outside the range, then
 millimetre quantisation; optionally (``projector_baseline_m`` > 0, off by default so that the
 benchmark's recorded scenes stay as they are) the shadow a structured-light projector beside the
-camera casts behind every near edge, where a Kinect reads nothing. Colour: per-frame exposure and white balance drifting smoothly along
+camera casts behind every near edge, where a Kinect reads nothing, and (``registration_border``,
+off by default) the bands at the frame's edges that depth registered to the colour camera never
+covers. Colour: per-frame exposure and white balance drifting smoothly along
 the scan (auto-exposure), gamma 2.2, per-pixel noise. Poses: the written poses carry a small
 per-frame error and a drift that accumulates along the scan.
 """
@@ -32,6 +34,8 @@ class SensorConfig:
     dropout: float = 0.005
     depth_range: tuple[float, float] | None = (0.2, 10.0)
     projector_baseline_m: float = 0.0  # Kinect v1: 0.075 (projector 7.5 cm to the camera's +x)
+    # shares of the width / height without depth at the (left, right, top, bottom) edges; None: off
+    registration_border: tuple[float, float, float, float] | None = None
     quantize_depth: bool = True
     color_noise: float = 2.0
     exposure_jitter: float = 0.12
@@ -45,7 +49,7 @@ class SensorConfig:
     def clean(cls) -> SensorConfig:
         """A perfect sensor: exact depth (still millimetre-quantised), colour and poses."""
         return cls(depth_noise=0.0, grazing_angle_deg=90.0, edge_dropout=0.0, dropout=0.0,
-                   depth_range=None, projector_baseline_m=0.0, quantize_depth=True, color_noise=0.0, exposure_jitter=0.0,
+                   depth_range=None, projector_baseline_m=0.0, registration_border=None, quantize_depth=True, color_noise=0.0, exposure_jitter=0.0,
                    white_balance_jitter=0.0, pose_noise_m=0.0, pose_noise_deg=0.0,
                    pose_drift_m=0.0, pose_drift_deg=0.0)
 
@@ -106,6 +110,25 @@ def projector_shadow(depth: np.ndarray, fx: float, baseline_m: float) -> np.ndar
     return surface & (blocker < column - 1e-9)
 
 
+# Kinect v1 depth registered to colour, measured on the real TUM (fr3) and SUN RGB-D frames of
+# tests/fixtures (640x480): columns 10 / 2 at the left, 26 / 43 at the right, rows 11 / 12 at the
+# top and 9 / 8 at the bottom hold no reading; their means as shares of the frame
+KINECT_REGISTRATION_BORDER = (6 / 640, 34.5 / 640, 11.5 / 480, 8.5 / 480)
+
+
+def border_mask(hw: tuple[int, int], border: tuple[float, float, float, float]) -> np.ndarray:
+    """[H,W] bool: the bands of ``border`` = shares (left, right, top, bottom) of the width and
+    height, each rounded to whole pixels."""
+    h, w = hw
+    left, right, top, bottom = (int(round(share * size)) for share, size in zip(border, (w, w, h, h)))
+    mask = np.zeros((h, w), dtype=bool)
+    mask[:, :left] = True
+    mask[:, w - right:w if right else 0] = True
+    mask[:top] = True
+    mask[h - bottom:h if bottom else 0] = True
+    return mask
+
+
 def sensor_depth(depth: np.ndarray, incidence: np.ndarray, rng: np.random.Generator,
                  config: SensorConfig, fx: float | None = None) -> np.ndarray:
     """Exact z-depth [H,W] (0 = no surface) -> sensor depth float32 [H,W] (0 = no reading).
@@ -141,6 +164,8 @@ def sensor_depth(depth: np.ndarray, incidence: np.ndarray, rng: np.random.Genera
         if fx is None:
             raise ValueError("sensor_depth: the projector shadow needs fx (the focal length in pixels)")
         valid &= ~projector_shadow(depth, fx, config.projector_baseline_m)
+    if config.registration_border is not None:
+        valid &= ~border_mask(depth.shape, config.registration_border)
     if config.depth_range is not None:
         valid &= (out >= config.depth_range[0]) & (out <= config.depth_range[1])
     valid &= out > 0
