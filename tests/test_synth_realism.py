@@ -140,7 +140,12 @@ def test_projector_shadow_switch_adds_holes_and_only_removes_readings():
 
 
 def test_registration_border_blanks_exactly_its_bands():
-    from odinseg.data.synthetic.sensor import KINECT_REGISTRATION_BORDER, SensorConfig, border_mask, sensor_depth
+    from odinseg.data.synthetic.sensor import (
+        KINECT_REGISTRATION_BORDER,
+        SensorConfig,
+        border_mask,
+        sensor_depth,
+    )
 
     mask = border_mask((H, W), KINECT_REGISTRATION_BORDER)
     expected = np.zeros((H, W), bool)
