@@ -34,7 +34,7 @@ INFERENCE_FILE = "inference.yaml"
 # the class list a preset gets when none is named
 CONVERT_FORMATS = ("odin", "mask2former", "backbone")
 CONVERT_CLASS_LISTS = ("scannet20", "scannet200", "coco", "matterport3d", "s3dis", "ai2thor")
-DEFAULT_CLASSES = {"mask2former_r50": "coco"}
+DEFAULT_CLASSES = {"mask2former_r50": "coco", "mask2former_swin_b": "coco"}
 
 
 def save_model(model: torch.nn.Module, config, classes: ClassList, folder: str | Path, *,

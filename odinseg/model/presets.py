@@ -9,8 +9,8 @@ and one per pixel-decoder scale, 6 deformable layers (8 heads, 4 points, FFN 102
 decoder layers with 100 queries and FFN 2048. ``odin_tiny`` (docs/design.md#working-at-cpu-scale) is the
 shipped demo / test model: ResNet-18 (or MobileNetV2), d = 96, fusion 1/2/1, 3 deformable
 layers, 6 decoder layers, 50 queries; it is meant for 120x160 input (``TINY_IMAGE_SIZE``).
-``mask2former_r50`` is Mask2Former's COCO instance model (2D only), the target of
-``convert-weights --format mask2former``.
+``mask2former_r50`` and ``mask2former_swin_b`` are Mask2Former's COCO instance models (2D
+only), the targets of ``convert-weights --format mask2former``.
 """
 
 from __future__ import annotations
@@ -86,6 +86,23 @@ def mask2former_r50(num_classes: int = 80, *, backbone_weights: str = "") -> ODI
 
     return ODINConfig(num_classes=num_classes,
                       backbone=BackboneConfig(name="resnet50", weights=backbone_weights),
+                      pixel_decoder=PixelDecoderConfig(output_conv_kernel=3),
+                      fusion=FusionConfig(mode="none"), only_2d=True)
+
+
+@register_preset
+def mask2former_swin_b(num_classes: int = 80, *, backbone_weights: str = "") -> ODINConfig:
+    """Mask2Former Swin-B (configs/coco/instance-segmentation/swin/
+    maskformer2_swin_base_IN21k_384_bs16_50ep.yaml: embed 128, depths 2/2/18/2, heads
+    4/8/16/32, window 12, drop path 0.3, no absolute position embedding), otherwise as
+    ``mask2former_r50``: 3x3 pixel-decoder output conv, no 3D layers (2D only)."""
+    from odinseg.model.backbone import BackboneConfig
+    from odinseg.model.fusion import FusionConfig
+    from odinseg.model.odin import ODINConfig
+    from odinseg.model.pixel_decoder import PixelDecoderConfig
+
+    return ODINConfig(num_classes=num_classes,
+                      backbone=BackboneConfig(name="swin_base", weights=backbone_weights),
                       pixel_decoder=PixelDecoderConfig(output_conv_kernel=3),
                       fusion=FusionConfig(mode="none"), only_2d=True)
 
