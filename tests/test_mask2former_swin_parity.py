@@ -23,8 +23,9 @@ import torch
 from test_mask2former_parity import _seeded_weights
 
 FIXTURE = Path(__file__).parent / "fixtures" / "mask2former_swin_b_official_parity.safetensors"
-# measured: class logits 1e-6, mask logits 1e-5 (values up to 21), instance scores 1e-7;
-# fp32 reassociation through 24 Swin blocks and 15 decoder layers, 10x under this bound
+# measured: class logits 3.1e-6, mask logits 3.4e-5 (values up to 21), scores 5.1e-7; the
+# official run itself moves by 3.5e-6 / 2.9e-5 / 4.0e-7 between 1 and 2 threads (fp32
+# summation order), so the bound is about 3x that spread
 TOLERANCE = 1e-4
 
 
@@ -40,11 +41,15 @@ def official():
 
 
 @pytest.fixture(scope="module")
-def converted(official):
+def official_state(official):
+    return _seeded_weights().seeded_state(official["manifest"])
+
+
+@pytest.fixture(scope="module")
+def converted(official_state):
     from odinseg.checkpoint import convert_checkpoint
 
-    state = _seeded_weights().seeded_state(official["manifest"])
-    return convert_checkpoint(state, fmt="mask2former", preset="mask2former_swin_b"), len(state)
+    return convert_checkpoint(official_state, fmt="mask2former", preset="mask2former_swin_b"), len(official_state)
 
 
 def test_fixture_records_the_official_swin_b_run(official):
@@ -105,3 +110,19 @@ def test_swin_b_instances_match_official_instance_inference(converted, official)
     np.testing.assert_array_equal(model_classes[order], t["instances.classes"].numpy())
     ours = result.masks.numpy()[order].reshape(len(order), -1)
     np.testing.assert_array_equal(ours, official_masks.astype(bool))
+
+
+def test_swin_b_checkpoint_is_odin_swin_b_2d_starting_point(official_state):
+    """Into ``odin_swin_b`` (``--allow-missing``): every Mask2Former tensor but the 3x3 output
+    conv loads; what stays at its init is ODIN's 3D layers and its 1x1 output conv's bias."""
+    from odinseg.checkpoint import convert_checkpoint
+
+    model, config, classes, report = convert_checkpoint(official_state, fmt="mask2former", preset="odin_swin_b",
+                                                        classes="coco", allow_missing=True)
+    assert not config.only_2d and classes.name == "coco"
+    assert len(report.mismatched) == 1
+    assert report.mismatched[0].startswith("sem_seg_head.pixel_decoder.layer_1.weight -> pixel_decoder.output_conv.0.weight")
+    assert report.dropped == ["criterion.empty_weight"]
+    three_d = ("backbone_fusion.", "decoder_fusion.", "mask_decoder.pe_layer.", "pixel_decoder.output_conv.0.")
+    assert report.missing and all(key.startswith(three_d) for key in report.missing)
+    assert len(report.loaded) == len(official_state) - 2

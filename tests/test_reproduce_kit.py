@@ -95,16 +95,20 @@ def tiny_official_checkpoint(path: Path, classes: str) -> None:
     torch.save({"model": state, "iteration": 1}, path)
 
 
-def tiny_mask2former_checkpoint(path: Path) -> None:
-    """A Mask2Former COCO R50 model-zoo .pkl with the official keys and shapes (the parity
-    fixture's manifest) and seeded values (its seeded_weights.py)."""
+MASK2FORMER_FIXTURES = {"mask2former_r50": "mask2former_official_parity.safetensors",
+                        "mask2former_swin_b": "mask2former_swin_b_official_parity.safetensors"}
+
+
+def tiny_mask2former_checkpoint(path: Path, preset: str) -> None:
+    """A Mask2Former COCO model-zoo .pkl of ``preset`` (R50 or Swin-B) with the official keys
+    and shapes (its parity fixture's manifest) and seeded values (seeded_weights.py)."""
     import importlib.util
     import pickle
 
     from safetensors import safe_open
 
     fixtures = Path(__file__).parent / "fixtures"
-    with safe_open(str(fixtures / "mask2former_official_parity.safetensors"), "pt") as handle:
+    with safe_open(str(fixtures / MASK2FORMER_FIXTURES[preset]), "pt") as handle:
         manifest = json.loads(handle.metadata()["manifest"])
     spec = importlib.util.spec_from_file_location("seeded_weights", fixtures / "mask2former_harness" / "seeded_weights.py")
     module = importlib.util.module_from_spec(spec)
@@ -163,7 +167,7 @@ def test_the_page_lists_every_dataset_and_row():
     groups = doc_commands()
     assert set(groups) == {"scannet", "matterport3d", "s3dis", "ai2thor", "coco"}
     counts = {g: sum(line.startswith("odinseg evaluate") for line in lines) for g, lines in groups.items()}
-    assert counts == {"scannet": 6, "matterport3d": 4, "s3dis": 3, "ai2thor": 2, "coco": 1}
+    assert counts == {"scannet": 6, "matterport3d": 4, "s3dis": 3, "ai2thor": 2, "coco": 2}
     for group, lines in groups.items():
         if group != "coco":  # COCO needs no preparation
             assert lines[0].startswith("odinseg prepare ")  # prepared before converting and evaluating
@@ -178,7 +182,7 @@ def test_every_command_runs_end_to_end(group, tmp_path, capsys):
     for line in doc_commands()[group]:
         args = argv(line, paths, group)
         if args[0] == "convert-weights" and "mask2former" in args:
-            tiny_mask2former_checkpoint(Path(args[1]))
+            tiny_mask2former_checkpoint(Path(args[1]), args[args.index("--preset") + 1])
         elif args[0] == "convert-weights":
             tiny_official_checkpoint(Path(args[1]), args[args.index("--classes") + 1])
         assert main(args) == 0, f"docs/reproduce.md: {line}\n{capsys.readouterr().err}"

@@ -7,8 +7,8 @@ safetensors file for ``BackboneConfig.weights``). Prints what was loaded, missin
 A model converted from official ODIN weights gets ``token_mode: official`` in its config.yaml
 (the official token, inpainting, padding and frame semantics; docs/model.md#token-modes-ours-and-the-official-semantics), so it
 reproduces the official outputs; Mask2Former (2D) starting points keep our default. A
-Mask2Former COCO checkpoint into ``--preset mask2former_r50`` (2D only, COCO classes) is the
-official model itself. :func:`odinseg.checkpoint.convert_checkpoint` is the conversion
+Mask2Former COCO checkpoint into ``--preset mask2former_r50`` or ``mask2former_swin_b`` (2D
+only, COCO classes) is the official model itself. :func:`odinseg.checkpoint.convert_checkpoint` is the conversion
 without the files.
 """
 
@@ -29,12 +29,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="odin: official ODIN checkpoint; mask2former: Mask2Former COCO checkpoint; "
                              "backbone: torchvision / detectron2 ResNet, Swin or MobileNetV2 weights")
     parser.add_argument("--preset", choices=preset_names(), default="odin_r50",
-                        help="our model the weights go into (default odin_r50); mask2former_r50 is "
-                             "Mask2Former's 2D-only COCO model")
+                        help="our model the weights go into (default odin_r50); mask2former_r50 and "
+                             "mask2former_swin_b are Mask2Former's 2D-only COCO models")
     parser.add_argument("--backbone", default=None,
                         help="with --format backbone: backbone name (default: the preset's)")
     parser.add_argument("--classes", choices=CONVERT_CLASS_LISTS, default=None,
-                        help="class list of the written model (default: coco for mask2former_r50, else "
+                        help="class list of the written model (default: coco for the mask2former presets, else "
                              "scannet20); for --format odin also ODIN's class order (matterport3d: the "
                              "160-class head, s3dis: 13, ai2thor: 117)")
     parser.add_argument("--allow-missing", action="store_true",
