@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from test_mask2former_parity import _seeded_weights
 
 FIXTURE = Path(__file__).parent / "fixtures" / "mask2former_swin_b_official_parity.safetensors"
@@ -121,7 +120,8 @@ def test_swin_b_checkpoint_is_odin_swin_b_2d_starting_point(official_state):
                                                         classes="coco", allow_missing=True)
     assert not config.only_2d and classes.name == "coco"
     assert len(report.mismatched) == 1
-    assert report.mismatched[0].startswith("sem_seg_head.pixel_decoder.layer_1.weight -> pixel_decoder.output_conv.0.weight")
+    assert report.mismatched[0].startswith(  # Mask2Former's 3x3 output conv vs ODIN's 1x1
+        "sem_seg_head.pixel_decoder.layer_1.weight -> pixel_decoder.output_conv.0.weight")
     assert report.dropped == ["criterion.empty_weight"]
     three_d = ("backbone_fusion.", "decoder_fusion.", "mask_decoder.pe_layer.", "pixel_decoder.output_conv.0.")
     assert report.missing and all(key.startswith(three_d) for key in report.missing)
