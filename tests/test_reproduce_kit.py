@@ -1,8 +1,8 @@
 """docs/reproduce.md cannot rot: every ``odinseg`` command on that page runs here, end to end,
 on tiny raw fixtures of its dataset (the writers of the prepare tests, from each format's
 documentation) and tiny official-layout ODIN checkpoints with random weights (the layout
-tests/test_convert.py spells out; for Mask2Former COCO the parity fixture's R50 manifest with
-seeded values), with ``--preset odin_tiny`` for ``odin_r50`` /
+tests/test_convert.py spells out; for Mask2Former COCO the R50 or Swin-B parity fixture's
+manifest with seeded values), with ``--preset odin_tiny`` for ``odin_r50`` /
 ``odin_swin_b`` (those layouts are covered by test_convert.py), ``--device cpu``, one
 worker, prepare at the fixture's frame size and test sizes of at most 32 pixels (everything
 else as written). The numbers are not checked: that needs the real data and weights."""
