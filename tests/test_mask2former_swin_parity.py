@@ -24,7 +24,7 @@ from test_mask2former_parity import _seeded_weights
 FIXTURE = Path(__file__).parent / "fixtures" / "mask2former_swin_b_official_parity.safetensors"
 # measured: class logits 3.1e-6, mask logits 3.4e-5 (values up to 21), scores 5.1e-7; the
 # official run itself moves by 3.5e-6 / 2.9e-5 / 4.0e-7 between 1 and 2 threads (fp32
-# summation order), so the bound is about 3x that spread
+# summation order; R50: up to 5.3e-5 in mask logits), so the bound is about 2-3x that spread
 TOLERANCE = 1e-4
 
 
