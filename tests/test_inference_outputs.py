@@ -127,6 +127,20 @@ def test_plys_round_trip(tmp_path):
         assert tuple(rgb[m]) == class_color(int(result.semantic[m]))
 
 
+def test_plys_carry_persistent_ids(tmp_path):
+    """A streaming map's instances.ply / semantic.ply hold its persistent ids, not ranks."""
+    import dataclasses
+
+    result = random_result()
+    ids = torch.tensor([41, 7, 3, 19, 5, 2])
+    stream = dataclasses.replace(result, instance_ids=ids)
+    per_point = brute_point_instance(stream, 0.2)
+    expected = np.where(per_point >= 0, ids.numpy()[per_point], 0)
+    for write in (write_instances_ply, write_semantic_ply):
+        v = PlyData.read(str(write(stream, tmp_path / "p.ply", min_score=0.2)))["vertex"]
+        np.testing.assert_array_equal(v["instance"], expected)
+
+
 def test_palette():
     colors = instance_colors(40).astype(int)
     distances = np.abs(colors[:, None] - colors[None]).sum(-1) + np.eye(40, dtype=int) * 999

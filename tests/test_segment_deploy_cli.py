@@ -57,3 +57,48 @@ def test_rerun_flag_writes_a_recording(tmp_path, checkpoint, scene):  # noqa: F8
     assert main(["segment", str(folder), "--out", str(tmp_path / "o"), "--checkpoint", str(checkpoint),
                  "--short-edge", "0", "--rerun", str(rrd)]) == 0
     assert rrd.is_file() and rrd.stat().st_size > 1000
+
+
+def test_stream_outputs_say_what_they_hold(tmp_path, checkpoint, scene, capsys, monkeypatch):  # noqa: F811
+    """--stream: the map's points are named as the targets, no ScanNet files of the map's length,
+    instances.ply holds the persistent ids, the summary counts what predictions.json holds after
+    --min-points, a --rerun file inside OUT survives the staging, OUT gets the umask's mode."""
+    import os
+
+    from plyfile import PlyData
+
+    import odinseg.inference.rerun_export as rerun_export
+
+    recorded = {}
+
+    def fake_write_rerun(result, path, **options):  # rerun-sdk is optional; the path handling is ours
+        recorded["instances"] = result.num_instances
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_bytes(b"rrd")
+        return Path(path)
+
+    monkeypatch.setattr(rerun_export, "require_rerun", lambda what="rerun": None)
+    monkeypatch.setattr(rerun_export, "write_rerun", fake_write_rerun)
+    folder = write_plain_folder(scene, tmp_path / "scan")
+    out = tmp_path / "streamed"
+    old_umask = os.umask(0o022)
+    try:
+        assert main(["segment", str(folder), "--out", str(out), "--checkpoint", str(checkpoint),
+                     "--short-edge", "0", "--min-score", "0", "--min-points", "5", "--stream",
+                     "--rerun", str(out / "rec" / "map.rrd")]) == 0
+    finally:
+        os.umask(old_umask)
+    printed = capsys.readouterr().out
+    assert (out.stat().st_mode & 0o777) == 0o755
+    assert (out / "rec" / "map.rrd").read_bytes() == b"rrd"
+    data = json.loads((out / "predictions.json").read_text())
+    assert [line for line in printed.splitlines() if line.startswith("targets:")] == [
+        f"targets: the stream's map, {data['num_points']} points (2 cm voxels of the keyframes' depth)"]
+    assert not (out / "scannet").exists() and "scannet/: not written" in printed
+    assert f"({len(data['instances'])} in predictions.json)" in printed
+    assert recorded["instances"] == len(data["instances"])
+    assert main(["segment", str(folder), "--out", str(tmp_path / "c"), "--checkpoint", str(checkpoint),
+                 "--rerun", str(tmp_path / "c")]) != 0
+    assert "--rerun: expected a file" in one_line_error(capsys) and not (tmp_path / "c").exists()
+    instance_field = PlyData.read(str(out / "instances.ply"))["vertex"]["instance"]
+    assert set(np.unique(instance_field).tolist()) <= {0} | {item["id"] for item in data["instances"]}

@@ -7,6 +7,7 @@ from __future__ import annotations
 import itertools
 import math
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -173,6 +174,14 @@ def test_bad_frames_are_skipped_and_counted():
     assert stream.add_frame(*frames[1], frame_id=3) == "out_of_order"
     assert stream.add_frame(rgb, None, K, pose, frame_id=6) == "no_depth"
     assert stream.add_frame(rgb, np.zeros_like(depth), K, pose, frame_id=7) == "no_depth"
+    lost = pose.copy()
+    lost[:3, 3] = np.nan
+    with pytest.warns(UserWarning, match="non-finite pose"):
+        assert stream.add_frame(rgb, depth, K, lost, frame_id=7) == "lost_tracking"
+    lost[0, 0] = np.inf
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # counted, not warned again
+        assert stream.add_frame(rgb, depth, K, lost, frame_id=7) == "lost_tracking"
     jumped = pose.copy()
     jumped[0, 3] += 3.0  # a 3 m tracking glitch for one frame
     assert stream.add_frame(rgb, depth, K, jumped, frame_id=8) == "pose_jump"
@@ -185,7 +194,8 @@ def test_bad_frames_are_skipped_and_counted():
                 for j in range(3)]
     assert statuses[:2] == ["pose_jump", "pose_jump"] and statuses[2] in ("keyframe", "frame")
     assert stream.relocalisations == 1
-    assert dict(stream.skipped) == {"repeated": 1, "out_of_order": 1, "no_depth": 2, "pose_jump": 3}
+    assert dict(stream.skipped) == {"repeated": 1, "out_of_order": 1, "no_depth": 2, "lost_tracking": 2,
+                                    "pose_jump": 3}
     assert stream.num_frames == 3
     with pytest.raises(InputError, match="frame size"):
         stream.add_frame(rgb[:, :30], depth[:30], K, far[2], frame_id=20)

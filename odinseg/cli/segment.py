@@ -110,6 +110,9 @@ def deployment_config(args: argparse.Namespace):
     if args.rerun is not None:
         from odinseg.inference.rerun_export import require_rerun
 
+        if Path(args.rerun).resolve() == Path(args.out).resolve():
+            raise InputError(f"--rerun: expected a file for the recording, got the output folder {args.rerun}")
+
         require_rerun("--rerun")
     return OutputConfig(min_points=args.min_points, non_overlapping=args.non_overlapping,
                         instance_plys=args.instance_plys, panoptic=args.panoptic,
@@ -123,7 +126,11 @@ def segment_3d(args: argparse.Namespace, segmenter, scene):
     from odinseg.inference.streaming import stream_scene, summarize_stream
 
     result, stream = stream_scene(scene, segmenter, progress=True)
-    return result.filter(args.score_threshold), [summarize_stream(stream)]
+    return result.filter(args.score_threshold), [
+        summarize_stream(stream),
+        f"targets: the stream's map, {result.num_points} points (2 cm voxels of the keyframes' depth)",
+        "scannet/: not written (the map's points are not the mesh vertices `odinseg eval` scores; "
+        "predictions.json and instances.ply hold the map)"]
 
 
 def reader_arguments(args: argparse.Namespace) -> dict:
@@ -167,6 +174,9 @@ def staged_output(out: str | Path, *, overwrite: bool) -> Iterator[Path]:
         raise InputError(f"{out}: already exists and is not empty (pass --overwrite to replace it)")
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    umask = os.umask(0)  # mkdtemp makes 0700; OUT gets what mkdir would give it
+    os.umask(umask)
+    staging.chmod(0o777 & ~umask)
     try:
         yield staging
     except BaseException:
@@ -179,6 +189,18 @@ def staged_output(out: str | Path, *, overwrite: bool) -> Iterator[Path]:
         shutil.rmtree(old, ignore_errors=True)
     else:
         staging.rename(out)
+
+
+def staged_path(path: str | Path, out: str | Path, staging: Path) -> Path:
+    """Where to write a file the user asked for at ``path`` while outputs are staged: inside
+    ``staging`` when ``path`` lies inside ``out`` (so it survives the replacement of
+    ``out``), else ``path`` itself."""
+    path = Path(path)
+    try:
+        inside = path.resolve().relative_to(Path(out).resolve())
+    except ValueError:
+        return path
+    return staging / inside
 
 
 def class_names_option(args: argparse.Namespace) -> list[str] | None:
@@ -339,23 +361,27 @@ def run(args: argparse.Namespace) -> int:
             print(segmenter.describe_model_size(*images[0][1].shape[:2]))
             lines = _segment_frames_2d(segmenter, images, staging, args.min_score)
         else:
-            scene, alignment = read_input_scene(args, source, options, load_mesh=not args.no_mesh)
+            # the stream predicts on its own map, never on a mesh
+            scene, alignment = read_input_scene(args, source, options,
+                                                load_mesh=not (args.no_mesh or args.stream))
             if alignment is not None:
                 write_json(staging / "alignment.json", alignment)
             config = deployment_config(args)
             segmenter = load_segmenter(args, score_threshold=args.score_threshold)
             print(segmenter.describe_model_size(scene.height, scene.width))
             result, extra = segment_3d(args, segmenter, scene)
-            write_scene_outputs(result, scene.rgb, staging, min_score=args.min_score,
-                                max_overlays=args.max_overlays, submission=bool(scene.scene_id), config=config)
-            lines = [*summarize_scene(result, args.min_score), *extra,
-                     describe_targets(scene, source, kind, args.no_mesh)]
+            write_scene_outputs(result, scene.rgb, staging, min_score=args.min_score, max_overlays=args.max_overlays,
+                                submission=bool(scene.scene_id) and not args.stream, config=config)
+            deployed = result.deployable(min_points=config.min_points, non_overlapping=config.non_overlapping)
+            lines = [*summarize_scene(deployed, args.min_score), *extra]
+            if not args.stream:
+                lines.append(describe_targets(scene, source, kind, args.no_mesh))
             if args.rerun is not None:
                 from odinseg.inference.rerun_export import write_rerun
 
-                deployed = result.deployable(min_points=config.min_points,
-                                             non_overlapping=config.non_overlapping)
-                lines.append(f"rerun: {write_rerun(deployed, args.rerun, scene=scene, min_score=args.min_score)}")
+                write_rerun(deployed, staged_path(args.rerun, args.out, staging), scene=scene,
+                            min_score=args.min_score)
+                lines.append(f"rerun: {args.rerun}")
     print("\n".join(lines))
     out = Path(args.out)
     print(f"wrote {out}/: " + ", ".join(sorted(p.name + ("/" if p.is_dir() else "") for p in out.iterdir())))

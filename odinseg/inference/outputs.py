@@ -80,11 +80,19 @@ def write_point_cloud(path: str | Path, xyz, colors, **scalar_fields) -> Path:
     return path
 
 
+def _point_ids(result: SceneInstances, point_instance: np.ndarray) -> np.ndarray:
+    """[M] the written id (``result.ids()``: persistent ids of a stream) of each point's
+    instance index, 0 for -1 (none)."""
+    ids = np.concatenate([[0], _numpy(result.ids())])
+    return ids[point_instance + 1]
+
+
 def write_instances_ply(result: SceneInstances, path: str | Path, min_score: float = 0.0) -> Path:
-    """Points coloured by instance (instances scoring below ``min_score`` not shown)."""
+    """Points coloured by instance (instances scoring below ``min_score`` not shown); the
+    ``instance`` field holds the ids of predictions.json."""
     point_instance = _numpy(result.point_instance(min_score))
     colors = color_points_by_instance(point_instance, result.num_instances)
-    return write_point_cloud(path, result.points, colors, instance=point_instance + 1,
+    return write_point_cloud(path, result.points, colors, instance=_point_ids(result, point_instance),
                              label=result.semantic)
 
 
@@ -92,7 +100,7 @@ def write_semantic_ply(result: SceneInstances, path: str | Path, min_score: floa
     """Points coloured by their predicted class."""
     point_instance = _numpy(result.point_instance(min_score))
     return write_point_cloud(path, result.points, class_colors(_numpy(result.semantic)),
-                             instance=point_instance + 1, label=result.semantic)
+                             instance=_point_ids(result, point_instance), label=result.semantic)
 
 
 def _rounded(values, digits: int = 4) -> list[float]:

@@ -29,6 +29,8 @@ Bad input, per frame (the returned status names it and ``skipped`` counts it):
 
 - ``"repeated"`` / ``"out_of_order"``: a ``frame_id`` equal to / below the last accepted one;
 - ``"no_depth"``: depth None or without any valid reading;
+- ``"lost_tracking"``: a pose with NaN or inf (the tracker lost itself; one warning, then
+  counted), as the file readers skip such frames;
 - ``"pose_jump"``: the camera moved more than ``max_jump`` metres since the last accepted
   frame (a tracking glitch). When ``jump_patience`` consecutive frames all jump, each within
   ``max_jump`` of the previous, the tracker has relocalised: that frame is accepted (counted
@@ -41,6 +43,7 @@ one-line :class:`odinseg.errors.InputError` (a programming error, not a sensor g
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
@@ -56,7 +59,7 @@ from odinseg.inference.results import SceneInstances
 
 KEYFRAME = "keyframe"
 FRAME = "frame"
-SKIP_REASONS = ("repeated", "out_of_order", "no_depth", "pose_jump")
+SKIP_REASONS = ("repeated", "out_of_order", "no_depth", "lost_tracking", "pose_jump")
 _VOTE_LIMIT = 254  # uint8 counters are halved when a row reaches this
 
 
@@ -227,6 +230,11 @@ class StreamingSegmenter:
                 return self._skip("out_of_order")
         if depth is None:
             return self._skip("no_depth")
+        if not bool(torch.isfinite(torch.as_tensor(cam_to_world)).all()):
+            if not self.skipped["lost_tracking"]:  # one warning; the rest are counted in skipped
+                warnings.warn("stream: skipping a frame with a non-finite pose (lost tracking); further "
+                              "ones are counted in stream.skipped['lost_tracking']", stacklevel=2)
+            return self._skip("lost_tracking")
 
         def batched(x):
             return torch.as_tensor(x)[None]
