@@ -126,3 +126,23 @@ class OracleSegmenter:
         semantic[torch.tensor([self.classes.ids.index(v // 1000) for v in gt]), torch.arange(gt.shape[0])] = 1
         self.passes.append(scene.num_views)
         return masks, classes, scores, semantic
+
+
+class NoisyOracleSegmenter(OracleSegmenter):
+    """The oracle's objects with noise, so that every branch of the map's bookkeeping runs: each
+    mask loses a random share of its points, an object is sometimes missed, a spurious blob of
+    nearby points sometimes appears, and scores are random in [0.05, 1)."""
+
+    def _run_pass(self, scene):
+        masks, classes, scores, semantic = super()._run_pass(scene)
+        rng = self.rng
+        keep = rng.random(masks.shape[0]) > 0.15  # missed objects
+        masks = masks[torch.from_numpy(keep)] & torch.from_numpy(rng.random((int(keep.sum()), masks.shape[1])) > 0.2)
+        classes = classes[torch.from_numpy(keep)]
+        if rng.random() < 0.5 and scene.points.shape[0]:
+            centre = scene.points[rng.integers(scene.points.shape[0])]
+            blob = (scene.points - centre).norm(dim=1) < 0.4
+            masks = torch.cat([masks, blob[None]])
+            classes = torch.cat([classes, torch.tensor([int(rng.integers(2, len(self.classes)))])])
+        scores = torch.from_numpy(rng.uniform(0.05, 1.0, masks.shape[0])).float()
+        return masks, classes, scores, semantic * torch.from_numpy(rng.random(semantic.shape)).float()

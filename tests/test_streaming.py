@@ -8,6 +8,7 @@ import itertools
 import math
 import sys
 import warnings
+from types import SimpleNamespace
 from pathlib import Path
 
 import numpy as np
@@ -18,8 +19,10 @@ from odinseg.data.classes import scannet20
 from odinseg.errors import InputError
 from odinseg.evaluation import InstanceEvaluator, scannet_benchmark
 from odinseg.evaluation.streaming import IdentityMetrics
+from odinseg.geometry.depth_edges import depth_edge_pixels
 from odinseg.geometry.sensor_cloud import sensor_cloud_reference
 from odinseg.inference.keyframes import KeyframeConfig, KeyframeSelector, pose_distance
+from odinseg.inference import streaming
 from odinseg.inference.streaming import StreamingConfig, StreamingSegmenter, match_instances
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -28,8 +31,8 @@ import _stream_fixtures as room  # noqa: E402
 HW = (60, 80)
 
 
-def run_stream(num_frames, config=None, seed=0):
-    stream = StreamingSegmenter(room.OracleSegmenter(seed), config or StreamingConfig(window=6, update_every=2))
+def run_stream(num_frames, config=None, segmenter=None):
+    stream = StreamingSegmenter(segmenter or room.OracleSegmenter(), config or StreamingConfig(window=6, update_every=2))
     metrics = IdentityMetrics(scannet_benchmark(), min_points=100)
     updates = 0
     for i, (rgb, depth, K, pose) in enumerate(room.frames(num_frames, HW)):
@@ -80,19 +83,198 @@ def test_state_stops_growing_once_the_room_is_covered():
     assert sizes[1] == sizes[0] and sizes[2] == sizes[0]  # later loops add nothing: flat state
 
 
-def test_map_cloud_equals_the_batch_sensor_cloud_of_its_keyframes():
-    stream = StreamingSegmenter(room.OracleSegmenter(), StreamingConfig(window=50, update_every=50))
+@pytest.mark.parametrize("edge_incidence_deg", [None, 80.0])
+def test_map_cloud_equals_the_batch_sensor_cloud_of_its_keyframes(edge_incidence_deg):
+    stream = StreamingSegmenter(room.OracleSegmenter(), StreamingConfig(window=50, update_every=50,
+                                                                        edge_incidence_deg=edge_incidence_deg))
     kept = []
     for i, frame in enumerate(room.frames(20, HW)):
         if stream.add_frame(*frame, frame_id=i) == "keyframe":
             kept.append(frame)
     depth, K, pose, rgb = (torch.from_numpy(np.stack([f[j] for f in kept])) for j in (1, 2, 3, 0))
+    if edge_incidence_deg is not None:  # the map leaves out the depth-edge pixels
+        edges = depth_edge_pixels(depth, K, max_incidence_deg=edge_incidence_deg)
+        assert 0 < int(edges.sum()) < 0.2 * edges.numel()
+        depth = torch.where(edges, torch.zeros_like(depth), depth)
     ref_points, ref_colors, _ = sensor_cloud_reference(depth, K, pose, rgb)
     points, colors, _ = stream.map.points()
     assert points.shape == ref_points.shape
     order = np.lexsort(np.round(points.numpy() / 0.02).T[::-1])
     torch.testing.assert_close(points[order], ref_points, atol=1e-5, rtol=0)
     assert (colors[order].int() - ref_colors.int()).abs().max() <= 1
+
+
+class DenseReferenceStream(StreamingSegmenter):
+    """The map's bookkeeping with dense [instances x map points] uint8 counters (the previous
+    implementation), as the reference for the sparse counters; no merging or pruning."""
+
+    def reset(self):
+        super().reset()
+        self.dense_ids = torch.zeros(0, dtype=torch.int64)
+        self.dense_classes = torch.zeros(0, dtype=torch.int64)
+        self.score_sum = torch.zeros(0, dtype=torch.float64)
+        self.observations = torch.zeros(0, dtype=torch.int64)
+        self.votes = torch.zeros(0, 0, dtype=torch.uint8)
+        self.seen = torch.zeros(0, 0, dtype=torch.uint8)
+
+    @staticmethod
+    def grow(counter, width):
+        return torch.cat([counter, counter.new_zeros(counter.shape[0], width - counter.shape[1])], 1)
+
+    def update(self):
+        if not self._window:
+            return
+        local = self._local()
+        masks, classes, scores, semantic = self.segmenter._run_pass(self.window_scene(local))
+        self._pending = 0
+        self.num_updates += 1
+        self._cached = None
+        self._semantic.data[local] += semantic.to(torch.float32).T
+        width = len(self.map)
+        self.votes, self.seen = self.grow(self.votes, width), self.grow(self.seen, width)
+        keep = masks.sum(1) >= self.config.min_points
+        masks, classes, scores = masks[keep], classes[keep], scores[keep].to(torch.float64)
+        seen = self.seen[:, local]
+        current = self.votes[:, local].to(torch.int16) * 2 > seen.to(torch.int16)
+        pairs = match_instances(masks, classes, current, self.dense_classes, self.config.match_iou,
+                                observed=seen > 0)
+        matched_window, matched_map = {a for a, _ in pairs}, {b for _, b in pairs}
+        for a, b in pairs:
+            self.votes[b, local] += masks[a].to(torch.uint8)
+            self.seen[b, local] += 1
+            self.score_sum[b] += scores[a]
+            self.observations[b] += 1
+        size = current.sum(1)
+        whole = (self.votes.to(torch.int16) * 2 > self.seen.to(torch.int16)).sum(1)
+        missed = [b for b in range(self.dense_ids.shape[0])
+                  if b not in matched_map and whole[b] > 0 and 2 * size[b] >= whole[b]]
+        self.observations[missed] += 1
+        new = [a for a in range(masks.shape[0]) if a not in matched_window and scores[a] >= self.config.new_score]
+        if new:
+            count = len(new)
+            votes = torch.zeros(count, width, dtype=torch.uint8)
+            votes[:, local] = masks[new].to(torch.uint8)
+            seen = torch.zeros(count, width, dtype=torch.uint8)
+            seen[:, local] = 1
+            self.votes, self.seen = torch.cat([self.votes, votes]), torch.cat([self.seen, seen])
+            self.dense_ids = torch.cat([self.dense_ids, torch.arange(self._next_instance, self._next_instance + count)])
+            self._next_instance += count
+            self.dense_classes = torch.cat([self.dense_classes, classes[new]])
+            self.score_sum = torch.cat([self.score_sum, scores[new]])
+            self.observations = torch.cat([self.observations, torch.ones(count, dtype=torch.int64)])
+        for b in torch.nonzero(self.seen.amax(1) >= streaming._VOTE_LIMIT).flatten():
+            self.votes[b] = (self.votes[b] + 1) // 2
+            self.seen[b] = (self.seen[b] + 1) // 2
+
+    def instances(self):
+        if self._pending:
+            self.update()
+        width = len(self.map)
+        masks = self.grow(self.votes, width).to(torch.int16) * 2 > self.grow(self.seen, width).to(torch.int16)
+        scores = (self.score_sum / self.observations.clamp_min(1)).to(torch.float32)
+        order = torch.nonzero(masks.any(1)).flatten()
+        order = order[torch.argsort(-scores[order], stable=True)]
+        return SimpleNamespace(masks=masks[order], scores=scores[order], instance_ids=self.dense_ids[order],
+                               label_ids=self.segmenter._label_ids(self.dense_classes[order]),
+                               semantic=self.segmenter._label_ids(self._semantic.data.argmax(1)))
+
+
+@pytest.mark.parametrize("vote_limit", [254, 4])
+def test_sparse_counters_equal_the_dense_ones(monkeypatch, vote_limit):
+    """Without merging and pruning the sparse per-instance counters give exactly what dense
+    [instances x points] counters give, pass after pass (noisy oracle; a low vote limit makes
+    the halving run)."""
+    monkeypatch.setattr(streaming, "_VOTE_LIMIT", vote_limit)
+    config = StreamingConfig(window=6, update_every=2, merge_iou=None, prune_points=0, prune_score=None)
+    sparse = StreamingSegmenter(room.NoisyOracleSegmenter(seed=3), config)
+    dense = DenseReferenceStream(room.NoisyOracleSegmenter(seed=3), config)
+    compared = 0
+    for i, frame in enumerate(room.frames(60, HW)):
+        sparse.add_frame(*frame, frame_id=i)
+        dense.add_frame(*frame, frame_id=i)
+        assert sparse.num_updates == dense.num_updates
+        if i % 5 == 4:
+            got, expected = sparse.instances(), dense.instances()
+            for name in ("masks", "scores", "instance_ids", "label_ids", "semantic"):
+                assert torch.equal(getattr(got, name), getattr(expected, name)), name
+            compared += 1
+    assert compared == 12 and sparse.num_updates >= 10
+    assert sparse.num_instances > len(room.OBJECTS)  # spurious blobs made map instances too
+    if vote_limit == 4:
+        assert max(int(t.seen.max()) for t in sparse._tracks) < 4  # halved
+
+
+def test_track_counters_add_like_dense_rows(monkeypatch):
+    """_Track.add (matching and merging) against dense uint8 rows over 200 points: sum, then
+    halve (rounding up) when an observation count reaches the limit."""
+    monkeypatch.setattr(streaming, "_VOTE_LIMIT", 10)
+    rng = np.random.default_rng(0)
+
+    def dense(points, votes, seen):
+        row_votes, row_seen = np.zeros(200, np.int64), np.zeros(200, np.int64)
+        row_votes[points.numpy()], row_seen[points.numpy()] = votes.numpy(), seen.numpy()
+        return row_votes, row_seen
+
+    for trial in range(20):
+        points = torch.from_numpy(np.sort(rng.choice(200, 60, replace=False)))
+        seen = torch.from_numpy(rng.integers(1, 9, 60)).to(torch.uint8)
+        votes = (seen.float() * torch.from_numpy(rng.random(60))).floor().to(torch.uint8)
+        track = streaming._Track(id=1, label=0, points=points, votes=votes, seen=seen, low=torch.zeros(3),
+                                 high=torch.ones(3), score_sum=0.5, observations=1)
+        other = torch.from_numpy(np.sort(rng.choice(200, 80, replace=False)))
+        other_seen = torch.from_numpy(rng.integers(1, 4, 80)).to(torch.uint8)
+        other_votes = torch.from_numpy(rng.integers(0, 2, 80)).to(torch.uint8) & other_seen
+        expected_votes, expected_seen = (a + b for a, b in zip(dense(points, votes, seen),
+                                                                dense(other, other_votes, other_seen)))
+        if expected_seen.max() >= 10:
+            expected_votes, expected_seen = (expected_votes + 1) // 2, (expected_seen + 1) // 2
+        track.add(other, other_votes, other_seen)
+        assert torch.equal(track.points, torch.from_numpy(np.nonzero(expected_seen)[0]))
+        got_votes, got_seen = dense(track.points, track.votes, track.seen)
+        np.testing.assert_array_equal(got_votes, expected_votes)
+        np.testing.assert_array_equal(got_seen, expected_seen)
+
+
+class DuplicatingOracle(room.OracleSegmenter):
+    """Every object twice per pass (a model that fires two queries on one object)."""
+
+    def _run_pass(self, scene):
+        masks, classes, scores, semantic = super()._run_pass(scene)
+        return torch.cat([masks, masks]), torch.cat([classes, classes]), torch.cat([scores, scores - 0.1]), semantic
+
+
+class OneOffBlobOracle(room.OracleSegmenter):
+    """The objects, plus in the first pass only a sofa 'found' on a patch of floor it sees."""
+
+    def _run_pass(self, scene):
+        masks, classes, scores, semantic = super()._run_pass(scene)
+        if len(self.passes) == 1:
+            p = scene.points
+            floor = p[:, 2] < 0.05
+            blob = floor & ((p[:, :2] - p[floor, :2].mean(0)).norm(dim=1) < 0.4)
+            masks = torch.cat([masks, blob[None]])
+            classes = torch.cat([classes, torch.tensor([self.classes.ids.index(6)])])
+            scores = torch.cat([scores, torch.tensor([0.9])])
+        return masks, classes, scores, semantic
+
+
+def test_duplicates_merge_into_the_older_id():
+    merged, metrics = run_stream(40, segmenter=DuplicatingOracle())
+    assert merged.num_merged > 0 and merged.num_instances == len(room.OBJECTS)
+    # the older id survives each merge: no object ever changes its id
+    assert metrics.result()["fragmentation"] == 1.0 and metrics.result()["id_switches"] == 0
+    kept, _ = run_stream(40, StreamingConfig(window=6, update_every=2, merge_iou=None), DuplicatingOracle())
+    assert kept.num_merged == 0 and kept.num_instances > len(room.OBJECTS)
+
+
+def test_a_one_off_detection_fades_and_is_pruned():
+    config = StreamingConfig(window=6, update_every=2, prune_score=0.3)
+    stream, metrics = run_stream(80, config, OneOffBlobOracle())
+    sofa_ids = [t.id for t in stream._tracks if stream.segmenter.classes.ids[t.label] == 6]
+    assert stream.num_pruned == 1 and len(sofa_ids) == 1  # the real sofa only
+    assert metrics.result()["fragmentation"] == 1.0
+    kept, _ = run_stream(80, StreamingConfig(window=6, update_every=2, prune_score=None), OneOffBlobOracle())
+    assert kept.num_pruned == 0 and kept.num_instances == len(room.OBJECTS) + 1
 
 
 def brute_force_matching(window_masks, window_classes, map_masks, map_classes, min_iou, observed):
@@ -216,7 +398,8 @@ def test_one_pass_of_a_real_model_becomes_the_map():
 
     torch.manual_seed(0)
     segmenter = Segmenter(ODIN(odin_tiny(num_classes=20)), scannet20(), config=SegmenterConfig(short_edge=None))
-    config = StreamingConfig(window=3, update_every=3, new_score=0.0, min_points=1,
+    config = StreamingConfig(window=3, update_every=3, new_score=0.0, min_points=1, merge_iou=None,
+                             prune_points=0, prune_score=None,
                              keyframes=KeyframeConfig(min_translation=0.0, min_rotation_deg=0.0, max_overlap=1.0))
     stream = StreamingSegmenter(segmenter, config)
     for i, frame in enumerate(room.frames(3, (36, 48), frames_per_loop=12)):

@@ -9,21 +9,31 @@ long scans).
 How it works. Each accepted frame goes through keyframe selection
 (:mod:`odinseg.inference.keyframes`: pose distance, then view overlap with what is already
 mapped); only keyframes are kept. A keyframe's pixels are pooled into the map's 2 cm voxels
-(the same sensor cloud as :func:`odinseg.geometry.sensor_cloud.sensor_cloud`; map points keep
-their index as the map grows). After every ``update_every`` new keyframes the model runs once
-on the last ``window`` keyframes, predicting on the map points those keyframes see. The
-window's instances are matched to the map's instances of the same class by 3D mask IoU on
-those points that the map instance has observed before (Hungarian, scipy ``linear_sum_assignment``, accepted above ``match_iou``): a
-matched map instance keeps its id and its mask becomes the per-point majority vote of every
-window it was matched in; an unmatched window instance scoring at least ``new_score`` gets a
-new id. A map instance's score is the sum of its matched scores divided by the number of
-windows that matched it or saw at least half of it and missed it (so objects found
-consistently keep their score, flickering ones fade). Semantic labels are the argmax of the summed per-class scores.
+(the same sensor cloud as :func:`odinseg.geometry.sensor_cloud.sensor_cloud`, less the
+depth-edge pixels, :func:`odinseg.geometry.depth_edges.depth_edge_pixels`, which lie between
+surfaces; map points keep their index as the map grows). After every ``update_every`` new
+keyframes the model runs once on the last ``window`` keyframes, predicting on the map points
+those keyframes see. The window's instances are matched to the map's instances of the same
+class by 3D mask IoU on those points that the map instance has observed before (Hungarian,
+scipy ``linear_sum_assignment``, accepted above ``match_iou``): a matched map instance keeps
+its id and its mask becomes the per-point majority vote of every window it was matched in;
+an unmatched window instance scoring at least ``new_score`` gets a new id. A map instance's
+score is the sum of its matched scores divided by the number of windows that matched it or
+saw at least half of it and missed it (so objects found consistently keep their score,
+flickering ones fade). Semantic labels are the argmax of the summed per-class scores.
+After each pass, map instances of one class whose masks overlap with IoU above
+``merge_iou`` (on the points both have observed) merge into the older one (its id stays; counters and scores add up), and map
+instances whose mask fell below ``prune_points`` points or whose score fell below
+``prune_score`` (seen again and again, found rarely) are dropped.
 
-Memory: the keyframes in the window (at most ``window`` views), the map's voxel sums, the
-coarse coverage set and per-instance vote counters ([K,M] uint8 each; a row that reaches 254
-observations is halved, rounding up) — all bounded by the scanned area, not the frame count:
-once the room is covered no frame becomes a keyframe and nothing grows.
+Cost and memory. Each map instance keeps sparse counters: the sorted map points it was
+observed on, with a vote and an observation count (uint8) per point; a pass reads and writes
+only the instances whose observed points meet the window's points, so its cost follows the
+window, not the map. The counters equal dense [instances x points] ones exactly (a row that
+reaches 254 observations is halved, rounding up, as before). The map holds 184 bytes per 2 cm
+voxel (key, sorted key and order, xyz/rgb/normal/count sums in float64, 20 semantic sums in
+float32) plus 10 bytes per (instance, observed point): bounded by the mapped area, not the
+frame count; once an area is covered no frame there becomes a keyframe and nothing grows.
 
 Bad input, per frame (the returned status names it and ``skipped`` counts it):
 
@@ -51,6 +61,7 @@ import torch
 
 from odinseg.data.scene import Scene
 from odinseg.errors import InputError
+from odinseg.geometry.depth_edges import depth_edge_pixels
 from odinseg.geometry.normals import nonzero_normals
 from odinseg.geometry.sensor_cloud import view_voxel_sums
 from odinseg.inference.api import Segmenter
@@ -60,7 +71,7 @@ from odinseg.inference.results import SceneInstances
 KEYFRAME = "keyframe"
 FRAME = "frame"
 SKIP_REASONS = ("repeated", "out_of_order", "no_depth", "lost_tracking", "pose_jump")
-_VOTE_LIMIT = 254  # uint8 counters are halved when a row reaches this
+_VOTE_LIMIT = 254  # uint8 counters are halved when a point's observations reach this
 
 
 @dataclass
@@ -69,13 +80,21 @@ class StreamingConfig:
     a pass after this many new keyframes (<= window); match_iou: least 3D IoU for a window
     instance to continue a map instance; new_score: least score for a window instance to
     start a new map instance (weaker ones only update matches); min_points: window instances
-    with fewer target points are ignored; max_jump / jump_patience: pose-jump handling."""
+    with fewer target points are ignored; merge_iou: map instances of one class overlapping
+    above this merge (None = never); prune_points / prune_score: map instances whose mask has
+    fewer points / whose score is lower are dropped (0 / None = never); edge_incidence_deg:
+    depth-edge pixels (steeper than this incidence, see depth_edge_pixels) stay out of the
+    map (None = keep every pixel); max_jump / jump_patience: pose-jump handling."""
 
     window: int = 8
     update_every: int = 2
     match_iou: float = 0.25
     new_score: float = 0.1
     min_points: int = 20
+    merge_iou: float | None = 0.5
+    prune_points: int = 20
+    prune_score: float | None = 0.05
+    edge_incidence_deg: float | None = 80.0
     max_jump: float = 1.0
     jump_patience: int = 3
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
@@ -88,19 +107,48 @@ class _Keyframe:
     frame_id: int
 
 
+class _Rows:
+    """A [n, width] tensor that grows by appending zero rows (capacity doubles, so appending
+    costs amortised O(new rows))."""
+
+    def __init__(self, width: int, dtype: torch.dtype) -> None:
+        self._buffer = torch.zeros(0, width, dtype=dtype)
+        self.length = 0
+
+    @property
+    def data(self) -> torch.Tensor:
+        return self._buffer[: self.length]
+
+    def extend(self, count: int) -> None:
+        needed = self.length + count
+        if needed > self._buffer.shape[0]:
+            grown = torch.zeros(max(needed, 2 * self._buffer.shape[0], 1024), self._buffer.shape[1],
+                                dtype=self._buffer.dtype)
+            grown[: self.length] = self.data
+            self._buffer = grown
+        self.length = needed
+
+    def nbytes(self) -> int:
+        return self._buffer.numel() * self._buffer.element_size()
+
+
 class _PointMap:
     """The map's 2 cm voxels: per-voxel sums (xyz, rgb, normal, count; see
     sensor_cloud.view_voxel_sums) in insertion order, so a point's index never changes."""
 
     def __init__(self, voxel_size: float) -> None:
         self.voxel_size = float(voxel_size)
-        self.keys = torch.zeros(0, dtype=torch.int64)
-        self.sums = torch.zeros(0, 10, dtype=torch.float64)
-        self._sorted = self.keys
-        self._order = self.keys
+        self.keys = _Rows(1, torch.int64)
+        self._sums = _Rows(10, torch.float64)
+        self._sorted = torch.zeros(0, dtype=torch.int64)  # the keys, ascending
+        self._order = torch.zeros(0, dtype=torch.int64)  # the map index of each sorted key
 
     def __len__(self) -> int:
-        return int(self.keys.shape[0])
+        return self.keys.length
+
+    @property
+    def sums(self) -> torch.Tensor:
+        return self._sums.data
 
     def insert(self, rows: torch.Tensor) -> torch.Tensor:
         """Add voxel sums rows [N,10]; returns the map index [N] int64 of each row's voxel."""
@@ -110,12 +158,22 @@ class _PointMap:
         found = (self._sorted[position] == keys) if len(self) else torch.zeros_like(keys, dtype=torch.bool)
         index = torch.empty_like(keys)
         index[found] = self._order[position[found]]
-        new_keys, inverse = torch.unique(keys[~found], return_inverse=True)
-        index[~found] = len(self) + inverse
-        self.keys = torch.cat([self.keys, new_keys])
-        self.sums = torch.cat([self.sums, self.sums.new_zeros(new_keys.shape[0], 10)])
-        self.sums.index_add_(0, index, rows)
-        self._sorted, self._order = torch.sort(self.keys)
+        new_keys, inverse = torch.unique(keys[~found], return_inverse=True)  # ascending
+        start = len(self)
+        index[~found] = start + inverse
+        self.keys.extend(new_keys.shape[0])
+        self.keys.data[start:, 0] = new_keys
+        self._sums.extend(new_keys.shape[0])
+        self._sums.data.index_add_(0, index, rows)
+        # merge the new keys into the sorted ones: O(map) copying, no sort of the whole map
+        slots = torch.searchsorted(self._sorted, new_keys) + torch.arange(new_keys.shape[0])
+        is_new = torch.zeros(len(self), dtype=torch.bool)
+        is_new[slots] = True
+        merged = torch.empty(len(self), dtype=torch.int64)
+        order = torch.empty(len(self), dtype=torch.int64)
+        merged[slots], order[slots] = new_keys, torch.arange(start, len(self))
+        merged[~is_new], order[~is_new] = self._sorted, self._order
+        self._sorted, self._order = merged, order
         return index
 
     def points(self, index: torch.Tensor | None = None
@@ -129,11 +187,66 @@ class _PointMap:
         normals = nonzero_normals(torch.nn.functional.normalize(total[:, 6:9], dim=-1))
         return points, colors, normals.to(torch.float32)
 
+    def nbytes(self) -> int:
+        return self.keys.nbytes() + self._sums.nbytes() + 8 * (self._sorted.numel() + self._order.numel())
 
-def _grow_columns(counter: torch.Tensor, width: int) -> torch.Tensor:
-    if counter.shape[1] >= width:
-        return counter
-    return torch.cat([counter, counter.new_zeros(counter.shape[0], width - counter.shape[1])], 1)
+
+@dataclass
+class _Track:
+    """One map instance: its sparse counters over the map points it was observed on (points
+    ascending; votes <= seen, seen >= 1 at every listed point) and a world box of those points
+    (padded by a voxel: a voxel's mean never leaves its voxel)."""
+
+    id: int
+    label: int  # model class index
+    points: torch.Tensor  # [n] int64 map points, ascending
+    votes: torch.Tensor  # [n] uint8 windows that put the point in the mask
+    seen: torch.Tensor  # [n] uint8 matched windows that saw the point
+    low: torch.Tensor  # [3] float32
+    high: torch.Tensor  # [3] float32
+    score_sum: float
+    observations: int  # matched + missed windows
+
+    def mask(self) -> torch.Tensor:
+        """[n] bool: the majority of the windows that saw each point put it in."""
+        return self.votes.to(torch.int16) * 2 > self.seen.to(torch.int16)
+
+    def mask_points(self) -> torch.Tensor:
+        return self.points[self.mask()]
+
+    @property
+    def score(self) -> float:
+        return self.score_sum / max(self.observations, 1)
+
+    def on(self, local: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(votes, seen) [L] uint8 at the map points ``local`` [L] (ascending), 0 where not
+        observed."""
+        position = torch.searchsorted(self.points, local).clamp_max(self.points.shape[0] - 1)
+        hit = self.points[position] == local
+        zero = torch.zeros((), dtype=torch.uint8)
+        return torch.where(hit, self.votes[position], zero), torch.where(hit, self.seen[position], zero)
+
+    def add(self, local: torch.Tensor, votes: torch.Tensor, seen: torch.Tensor) -> None:
+        """Add counters votes, seen [L] (int) at the map points ``local`` [L] (ascending), then
+        halve the counters if some point's observations reached the limit."""
+        points = torch.unique(torch.cat([self.points, local]))
+        total_votes = torch.zeros(points.shape[0], dtype=torch.int16)
+        total_seen = torch.zeros(points.shape[0], dtype=torch.int16)
+        mine = torch.searchsorted(points, self.points)
+        theirs = torch.searchsorted(points, local)
+        total_votes[mine] = self.votes.to(torch.int16)
+        total_seen[mine] = self.seen.to(torch.int16)
+        total_votes[theirs] += votes.to(torch.int16)
+        total_seen[theirs] += seen.to(torch.int16)
+        if points.numel() and int(total_seen.max()) >= _VOTE_LIMIT:
+            total_votes, total_seen = (total_votes + 1) // 2, (total_seen + 1) // 2
+        self.points, self.votes, self.seen = points, total_votes.to(torch.uint8), total_seen.to(torch.uint8)
+
+    def grow_box(self, low: torch.Tensor, high: torch.Tensor) -> None:
+        self.low, self.high = torch.minimum(self.low, low), torch.maximum(self.high, high)
+
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in (self.points, self.votes, self.seen, self.low, self.high))
 
 
 def match_instances(window_masks: torch.Tensor, window_classes: torch.Tensor,
@@ -162,6 +275,14 @@ def match_instances(window_masks: torch.Tensor, window_classes: torch.Tensor,
     iou[window_classes[:, None] != map_classes[None, :]] = 0.0
     rows, cols = linear_sum_assignment(iou.numpy(), maximize=True)
     return [(int(r), int(c)) for r, c in zip(rows, cols) if iou[r, c] > min_iou]
+
+
+def _sorted_overlap(a: torch.Tensor, b: torch.Tensor) -> int:
+    """|a & b| of two ascending int64 index sets."""
+    if a.numel() == 0 or b.numel() == 0:
+        return 0
+    position = torch.searchsorted(b, a).clamp_max(b.shape[0] - 1)
+    return int((b[position] == a).sum())
 
 
 class StreamingSegmenter:
@@ -201,13 +322,10 @@ class StreamingSegmenter:
         self.num_frames = 0  # accepted frames
         self.num_keyframes = 0
         self.num_updates = 0  # model passes
-        self._ids = torch.zeros(0, dtype=torch.int64)
-        self._classes = torch.zeros(0, dtype=torch.int64)  # model class index
-        self._score_sum = torch.zeros(0, dtype=torch.float64)
-        self._observations = torch.zeros(0, dtype=torch.int64)  # matched + missed windows
-        self._votes = torch.zeros(0, 0, dtype=torch.uint8)  # [K,M] windows that put the point in
-        self._seen = torch.zeros(0, 0, dtype=torch.uint8)  # [K,M] matched windows that saw the point
-        self._semantic = torch.zeros(len(self.segmenter.classes), 0, dtype=torch.float32)  # [C,M]
+        self.num_merged = 0  # map instances merged into an older one
+        self.num_pruned = 0  # map instances dropped
+        self._tracks: list[_Track] = []  # creation order
+        self._semantic = _Rows(len(self.segmenter.classes), torch.float32)  # [M,C] summed class scores
         self._next_instance = 1
         self._cached: SceneInstances | None = None
 
@@ -217,6 +335,11 @@ class StreamingSegmenter:
     def frame_ids(self) -> list[int]:
         """Frame ids of the keyframes in the current window."""
         return [k.frame_id for k in self._window]
+
+    @property
+    def num_instances(self) -> int:
+        """Map instances now (merged and pruned ones gone)."""
+        return len(self._tracks)
 
     def add_frame(self, rgb, depth, intrinsics, cam_to_world, frame_id: int | None = None) -> str:
         """Add one frame: rgb [3,H,W] uint8, depth [H,W] metres (0 = no reading; None = none),
@@ -262,10 +385,16 @@ class StreamingSegmenter:
         self.num_frames += 1
         if not self.selector.consider(view.depth[0], view.intrinsics[0], pose):
             return FRAME
-        rows = view_voxel_sums(view.depth, view.intrinsics, view.cam_to_world, view.rgb,
-                               self.map.voxel_size)
+        surface = view.depth
+        if self.config.edge_incidence_deg is not None:
+            edges = depth_edge_pixels(view.depth, view.intrinsics, max_incidence_deg=self.config.edge_incidence_deg)
+            surface = torch.where(edges, torch.zeros_like(surface), surface)
+        rows = view_voxel_sums(surface, view.intrinsics, view.cam_to_world, view.rgb, self.map.voxel_size)
+        if rows.shape[0] == 0:  # every reading at a depth edge: nothing to map
+            return FRAME
         self._window.append(_Keyframe(view=view, points=torch.unique(self.map.insert(rows)),
                                       frame_id=self._last_id))
+        self._semantic.extend(len(self.map) - self._semantic.length)
         self.num_keyframes += 1
         self._pending += 1
         self._cached = None
@@ -279,11 +408,16 @@ class StreamingSegmenter:
 
     # ------------------------------------------------------------------ the map
 
-    def window_scene(self) -> Scene:
-        """The window's keyframes as a Scene whose target points are the map points they see."""
+    def _local(self) -> torch.Tensor:
+        """[L] int64 ascending: the map points the window's keyframes see."""
         if not self._window:
             raise InputError("stream: no keyframe yet (call add_frame with frames that have depth)")
-        local = torch.unique(torch.cat([k.points for k in self._window]))
+        return torch.unique(torch.cat([k.points for k in self._window]))
+
+    def window_scene(self, local: torch.Tensor | None = None) -> Scene:
+        """The window's keyframes as a Scene whose target points are the map points they see
+        (``local``, from :meth:`_local` when None)."""
+        local = self._local() if local is None else local
         points, colors, normals = self.map.points(local)
         views = [k.view for k in self._window]
         return Scene(rgb=torch.cat([v.rgb for v in views]), depth=torch.cat([v.depth for v in views]),
@@ -295,57 +429,98 @@ class StreamingSegmenter:
         """Run the model on the window now and merge its instances into the map."""
         if not self._window:
             return
-        local = torch.unique(torch.cat([k.points for k in self._window]))  # [L]
-        scene = self.window_scene()
+        local = self._local()  # [L]
+        scene = self.window_scene(local)
         segmenter = self.segmenter
         masks, classes, scores, semantic = segmenter._run_pass(
             segmenter._model_views(segmenter.prepare_targets(scene)))
         self._pending = 0
         self.num_updates += 1
         self._cached = None
-        width = len(self.map)
-        self._votes = _grow_columns(self._votes, width)
-        self._seen = _grow_columns(self._seen, width)
-        self._semantic = _grow_columns(self._semantic, width)
-        self._semantic[:, local] += semantic.to(torch.float32)
+        self._semantic.data[local] += semantic.to(torch.float32).T
         keep = masks.sum(1) >= self.config.min_points
-        masks, classes, scores = masks[keep], classes[keep], scores[keep].to(torch.float64)
-        seen = self._seen[:, local]
-        current = self._votes[:, local].to(torch.int16) * 2 > seen.to(torch.int16)
-        pairs = match_instances(masks, classes, current, self._classes, self.config.match_iou,
-                                observed=seen > 0)
+        masks, classes, scores = masks[keep].cpu(), classes[keep].cpu(), scores[keep].to(torch.float64).cpu()
+        pad = self.map.voxel_size
+        low, high = scene.points.amin(0) - pad, scene.points.amax(0) + pad  # the window's box
+        # the map instances with an observed point among the window's: only they can match or miss
+        nearby = [(t, *t.on(local)) for t in self._tracks
+                  if bool((t.low <= high).all() and (t.high >= low).all())]
+        nearby = [(t, v, s) for t, v, s in nearby if bool(s.any())]
+        candidates = [t for t, _, _ in nearby]
+        empty = torch.zeros(0, local.shape[0], dtype=torch.uint8)
+        votes = torch.stack([v for _, v, _ in nearby]) if nearby else empty
+        seen = torch.stack([s for _, _, s in nearby]) if nearby else empty
+        current = votes.to(torch.int16) * 2 > seen.to(torch.int16)  # [B,L] their masks here
+        pairs = match_instances(masks, classes, current, torch.tensor([t.label for t in candidates], dtype=torch.int64),
+                                self.config.match_iou, observed=seen > 0)
         matched_window = {a for a, _ in pairs}
         matched_map = {b for _, b in pairs}
+        ones = torch.ones(local.shape[0], dtype=torch.uint8)
+        touched = set()
         for a, b in pairs:
-            self._votes[b, local] += masks[a].to(torch.uint8)
-            self._seen[b, local] += 1
-            self._score_sum[b] += scores[a]
-            self._observations[b] += 1
+            track = candidates[b]
+            track.add(local, masks[a].to(torch.uint8), ones)
+            track.grow_box(low, high)
+            track.score_sum += float(scores[a])
+            track.observations += 1
+            touched.add(track.id)
         # a map instance this window saw (at least half of its points) but did not find
         size = current.sum(1)
-        whole = (self._votes.to(torch.int16) * 2 > self._seen.to(torch.int16)).sum(1)
-        missed = [b for b in range(self._ids.shape[0])
-                  if b not in matched_map and whole[b] > 0 and 2 * size[b] >= whole[b]]
-        self._observations[missed] += 1
-        new = [a for a in range(masks.shape[0]) if a not in matched_window
-               and scores[a] >= self.config.new_score]
-        if new:
-            count = len(new)
-            votes = torch.zeros(count, width, dtype=torch.uint8)
-            votes[:, local] = masks[new].to(torch.uint8)
-            seen = torch.zeros(count, width, dtype=torch.uint8)
-            seen[:, local] = 1
-            self._votes = torch.cat([self._votes, votes])
-            self._seen = torch.cat([self._seen, seen])
-            self._ids = torch.cat([self._ids, torch.arange(self._next_instance, self._next_instance + count)])
-            self._next_instance += count
-            self._classes = torch.cat([self._classes, classes[new]])
-            self._score_sum = torch.cat([self._score_sum, scores[new]])
-            self._observations = torch.cat([self._observations, torch.ones(count, dtype=torch.int64)])
-        full = torch.nonzero(self._seen.amax(1) >= _VOTE_LIMIT).flatten() if width else []
-        for b in full:
-            self._votes[b] = (self._votes[b] + 1) // 2
-            self._seen[b] = (self._seen[b] + 1) // 2
+        for b, track in enumerate(candidates):
+            if b in matched_map:
+                continue
+            whole = int(track.mask().sum())
+            if whole > 0 and 2 * int(size[b]) >= whole:
+                track.observations += 1
+                touched.add(track.id)
+        for a in range(masks.shape[0]):
+            if a in matched_window or scores[a] < self.config.new_score:
+                continue
+            self._tracks.append(_Track(id=self._next_instance, label=int(classes[a]), points=local.clone(),
+                                       votes=masks[a].to(torch.uint8), seen=ones.clone(), low=low.clone(),
+                                       high=high.clone(), score_sum=float(scores[a]), observations=1))
+            touched.add(self._next_instance)
+            self._next_instance += 1
+        self._merge_and_prune([t for t in self._tracks if t.id in touched])
+
+    def _merge_and_prune(self, touched: list[_Track]) -> None:
+        """Merge touched map instances of one class overlapping above ``merge_iou`` into the
+        older one (greedily, highest IoU first), then drop touched ones too small or too weak."""
+        config = self.config
+        gone: set[int] = set()
+        if config.merge_iou is not None and len(touched) > 1:
+            masks = {t.id: t.mask_points() for t in touched}
+            pairs = []
+            for i, first in enumerate(touched):
+                for second in touched[i + 1:]:
+                    if first.label != second.label or not bool((first.low <= second.high).all()
+                                                               and (first.high >= second.low).all()):
+                        continue
+                    # IoU on the points both have observed (as in matching: a part only one of
+                    # them has seen does not count against the pair)
+                    inter = _sorted_overlap(masks[first.id], masks[second.id])
+                    union = (_sorted_overlap(masks[first.id], second.points)
+                             + _sorted_overlap(masks[second.id], first.points) - inter)
+                    if union and inter / union > config.merge_iou:
+                        pairs.append((inter / union, first, second))
+            for _, older, younger in sorted(pairs, key=lambda p: (-p[0], p[1].id, p[2].id)):
+                if older.id in gone or younger.id in gone:
+                    continue
+                older.add(younger.points, younger.votes, younger.seen)
+                older.grow_box(younger.low, younger.high)
+                older.score_sum += younger.score_sum
+                older.observations += younger.observations
+                gone.add(younger.id)
+                self.num_merged += 1
+        for track in touched:
+            if track.id in gone:
+                continue
+            if (config.prune_points and int(track.mask().sum()) < config.prune_points) or \
+                    (config.prune_score is not None and track.score < config.prune_score):
+                gone.add(track.id)
+                self.num_pruned += 1
+        if gone:
+            self._tracks = [t for t in self._tracks if t.id not in gone]
 
     def instances(self) -> SceneInstances:
         """The map's instances on every map point, descending score, ``instance_ids`` the
@@ -358,30 +533,32 @@ class StreamingSegmenter:
         if len(self.map) == 0:
             raise InputError("stream: no keyframe yet (call add_frame with frames that have depth)")
         width = len(self.map)
-        votes = _grow_columns(self._votes, width).to(torch.int16)
-        masks = votes * 2 > _grow_columns(self._seen, width).to(torch.int16)
-        scores = (self._score_sum / self._observations.clamp_min(1)).to(torch.float32)
-        present = masks.any(1)
-        order = torch.nonzero(present).flatten()
+        masks = torch.zeros(len(self._tracks), width, dtype=torch.bool)
+        for k, track in enumerate(self._tracks):
+            masks[k, track.mask_points()] = True
+        scores = torch.tensor([t.score_sum / max(t.observations, 1) for t in self._tracks],
+                              dtype=torch.float64).to(torch.float32)
+        order = torch.nonzero(masks.any(1)).flatten()
         order = order[torch.argsort(-scores[order], stable=True)]
-        semantic = _grow_columns(self._semantic, width)
+        labels = torch.tensor([t.label for t in self._tracks], dtype=torch.int64)
+        ids = torch.tensor([t.id for t in self._tracks], dtype=torch.int64)
         points, colors, _ = self.map.points()
         segmenter = self.segmenter
         self._cached = SceneInstances(
-            points=points, masks=masks[order], label_ids=segmenter._label_ids(self._classes[order]),
-            scores=scores[order], semantic=segmenter._label_ids(semantic.argmax(0)),
+            points=points, masks=masks[order], label_ids=segmenter._label_ids(labels[order]),
+            scores=scores[order], semantic=segmenter._label_ids(self._semantic.data.argmax(1)),
             classes=segmenter.classes, colors=colors, frame_ids=None, scene_id=self.scene_id,
-            instance_ids=self._ids[order].clone())
+            instance_ids=ids[order])
         return self._cached
 
     def state_bytes(self) -> int:
         """Bytes of tensors this stream holds (keyframes, map, coverage, instances)."""
-        tensors = [self.map.keys, self.map.sums, self.map._sorted, self.map._order, self.selector.covered,
-                   self._ids, self._classes, self._score_sum, self._observations, self._votes,
-                   self._seen, self._semantic]
+        total = self.map.nbytes() + self._semantic.nbytes() + sum(t.nbytes() for t in self._tracks)
+        total += self.selector.covered.numel() * self.selector.covered.element_size()
         for keyframe in self._window:
-            tensors += [keyframe.points, keyframe.view.rgb, keyframe.view.depth]
-        return sum(t.numel() * t.element_size() for t in tensors)
+            total += sum(t.numel() * t.element_size() for t in (keyframe.points, keyframe.view.rgb,
+                                                                 keyframe.view.depth))
+        return total
 
 
 def stream_scene(scene: Scene, segmenter: Segmenter | None = None, config: StreamingConfig | None = None,
@@ -400,11 +577,12 @@ def stream_scene(scene: Scene, segmenter: Segmenter | None = None, config: Strea
 
 
 def summarize_stream(stream: StreamingSegmenter) -> str:
-    """One line: frames, keyframes, passes, map size and the skip counts."""
+    """One line: frames, keyframes, passes, map size, instances and the skip counts."""
     skipped = ", ".join(f"{n} {reason}" for reason, n in sorted(stream.skipped.items())) or "none"
     return (f"{stream.num_frames} frames accepted, {stream.num_keyframes} keyframes, "
             f"{stream.num_updates} model passes, {len(stream.map)} map points, "
-            f"{int(stream._ids.shape[0])} map instances; skipped: {skipped}")
+            f"{stream.num_instances} map instances ({stream.num_merged} merged, {stream.num_pruned} pruned); "
+            f"skipped: {skipped}")
 
 
 __all__ = ["StreamingSegmenter", "StreamingConfig", "KeyframeConfig", "match_instances", "stream_scene",
