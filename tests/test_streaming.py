@@ -235,6 +235,26 @@ def test_track_counters_add_like_dense_rows(monkeypatch):
         np.testing.assert_array_equal(got_seen, expected_seen)
 
 
+def test_merge_iou_on_co_observed_points_equals_sets():
+    rng = np.random.default_rng(1)
+    tracks = []
+    for k in range(5):
+        points = np.sort(rng.choice(300, int(rng.integers(1, 200)), replace=False))
+        seen = rng.integers(1, 4, points.shape[0])
+        votes = np.minimum(seen, rng.integers(0, 4, points.shape[0]))
+        tracks.append(streaming._Track(id=k + 1, label=0, points=torch.from_numpy(points),
+                                       votes=torch.from_numpy(votes).to(torch.uint8),
+                                       seen=torch.from_numpy(seen).to(torch.uint8), low=torch.zeros(3),
+                                       high=torch.ones(3), score_sum=0.5, observations=1))
+    got = streaming._co_observed_iou(tracks)
+    for i, a in enumerate(tracks):
+        for j, b in enumerate(tracks):
+            mask_a, mask_b = set(a.mask_points().tolist()), set(b.mask_points().tolist())
+            inter = len(mask_a & mask_b)
+            union = len(mask_a & set(b.points.tolist())) + len(mask_b & set(a.points.tolist())) - inter
+            assert float(got[i, j]) == pytest.approx(inter / union if union else 0.0, abs=1e-12)
+
+
 class DuplicatingOracle(room.OracleSegmenter):
     """Every object twice per pass (a model that fires two queries on one object)."""
 

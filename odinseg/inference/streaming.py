@@ -107,6 +107,24 @@ class _Keyframe:
     frame_id: int
 
 
+def _merge_sorted(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Union of two ascending int64 sets a [n], b [l] without sorting them again: (union [u]
+    ascending, the position [n] of each a in it, the position [l] of each b in it). O(n + l log n)."""
+    if a.numel():
+        hit = a[torch.searchsorted(a, b).clamp_max(a.shape[0] - 1)] == b
+        extra = b[~hit]
+    else:
+        extra = b
+    slots = torch.searchsorted(a, extra) + torch.arange(extra.shape[0])
+    is_extra = torch.zeros(a.shape[0] + extra.shape[0], dtype=torch.bool)
+    is_extra[slots] = True
+    union = torch.empty(is_extra.shape[0], dtype=torch.int64)
+    union[slots] = extra
+    position_a = torch.nonzero(~is_extra).flatten()
+    union[position_a] = a
+    return union, position_a, torch.searchsorted(union, b)
+
+
 class _Rows:
     """A [n, width] tensor that grows by appending zero rows (capacity doubles, so appending
     costs amortised O(new rows))."""
@@ -166,13 +184,9 @@ class _PointMap:
         self._sums.extend(new_keys.shape[0])
         self._sums.data.index_add_(0, index, rows)
         # merge the new keys into the sorted ones: O(map) copying, no sort of the whole map
-        slots = torch.searchsorted(self._sorted, new_keys) + torch.arange(new_keys.shape[0])
-        is_new = torch.zeros(len(self), dtype=torch.bool)
-        is_new[slots] = True
-        merged = torch.empty(len(self), dtype=torch.int64)
+        merged, old_slots, new_slots = _merge_sorted(self._sorted, new_keys)
         order = torch.empty(len(self), dtype=torch.int64)
-        merged[slots], order[slots] = new_keys, torch.arange(start, len(self))
-        merged[~is_new], order[~is_new] = self._sorted, self._order
+        order[old_slots], order[new_slots] = self._order, torch.arange(start, len(self))
         self._sorted, self._order = merged, order
         return index
 
@@ -229,11 +243,9 @@ class _Track:
     def add(self, local: torch.Tensor, votes: torch.Tensor, seen: torch.Tensor) -> None:
         """Add counters votes, seen [L] (int) at the map points ``local`` [L] (ascending), then
         halve the counters if some point's observations reached the limit."""
-        points = torch.unique(torch.cat([self.points, local]))
+        points, mine, theirs = _merge_sorted(self.points, local)
         total_votes = torch.zeros(points.shape[0], dtype=torch.int16)
         total_seen = torch.zeros(points.shape[0], dtype=torch.int16)
-        mine = torch.searchsorted(points, self.points)
-        theirs = torch.searchsorted(points, local)
         total_votes[mine] = self.votes.to(torch.int16)
         total_seen[mine] = self.seen.to(torch.int16)
         total_votes[theirs] += votes.to(torch.int16)
@@ -277,12 +289,25 @@ def match_instances(window_masks: torch.Tensor, window_classes: torch.Tensor,
     return [(int(r), int(c)) for r, c in zip(rows, cols) if iou[r, c] > min_iou]
 
 
-def _sorted_overlap(a: torch.Tensor, b: torch.Tensor) -> int:
-    """|a & b| of two ascending int64 index sets."""
-    if a.numel() == 0 or b.numel() == 0:
-        return 0
-    position = torch.searchsorted(b, a).clamp_max(b.shape[0] - 1)
-    return int((b[position] == a).sum())
+def _co_observed_iou(tracks: list[_Track]) -> torch.Tensor:
+    """[T,T] float64 mask IoU of every pair of tracks on the points both have observed:
+    inter / (|mask_i & observed_j| + |mask_j & observed_i| - inter) (0 where that is 0)."""
+    low = min(int(t.points[0]) for t in tracks if t.points.numel())
+    high = max(int(t.points[-1]) for t in tracks if t.points.numel())
+    present = torch.zeros(high - low + 1, dtype=torch.bool)  # occupancy: no sort of the union
+    for track in tracks:
+        present[track.points - low] = True
+    rank = torch.cumsum(present, 0) - 1
+    observed = torch.zeros(len(tracks), int(present.sum()))
+    masks = torch.zeros_like(observed)
+    for k, track in enumerate(tracks):
+        position = rank[track.points - low]
+        observed[k, position] = 1.0
+        masks[k, position[track.mask()]] = 1.0
+    inter = (masks @ masks.T).to(torch.float64)  # exact: counts below 2**24
+    in_other = (masks @ observed.T).to(torch.float64)  # [i, j] = |mask_i & observed_j|
+    union = in_other + in_other.T - inter
+    return torch.where(union > 0, inter / union.clamp_min(1), torch.zeros_like(inter))
 
 
 class StreamingSegmenter:
@@ -489,20 +514,12 @@ class StreamingSegmenter:
         config = self.config
         gone: set[int] = set()
         if config.merge_iou is not None and len(touched) > 1:
-            masks = {t.id: t.mask_points() for t in touched}
             pairs = []
-            for i, first in enumerate(touched):
-                for second in touched[i + 1:]:
-                    if first.label != second.label or not bool((first.low <= second.high).all()
-                                                               and (first.high >= second.low).all()):
-                        continue
-                    # IoU on the points both have observed (as in matching: a part only one of
-                    # them has seen does not count against the pair)
-                    inter = _sorted_overlap(masks[first.id], masks[second.id])
-                    union = (_sorted_overlap(masks[first.id], second.points)
-                             + _sorted_overlap(masks[second.id], first.points) - inter)
-                    if union and inter / union > config.merge_iou:
-                        pairs.append((inter / union, first, second))
+            iou = _co_observed_iou(touched)
+            labels = torch.tensor([t.label for t in touched])
+            iou[labels[:, None] != labels[None, :]] = 0.0
+            for i, j in torch.nonzero(torch.triu(iou, diagonal=1) > config.merge_iou).tolist():
+                pairs.append((float(iou[i, j]), touched[i], touched[j]))
             for _, older, younger in sorted(pairs, key=lambda p: (-p[0], p[1].id, p[2].id)):
                 if older.id in gone or younger.id in gone:
                     continue
