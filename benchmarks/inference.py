@@ -19,8 +19,9 @@ randomly initialised ``odin_tiny`` (weights change neither memory nor time).
 - ours: one process feeds the frames one at a time to ``StreamingSegmenter`` and prints, at
   each ``--frames`` checkpoint, peak resident memory (VmHWM, which covers torch's
   allocations; tracemalloc would only see Python objects), current RSS, the stream's own
-  tensors (``state_bytes``), map points and instances, keyframes, passes, cumulative time,
-  keyframes/s and the per-frame latency of ``add_frame`` (median, 95th percentile, max; a
+  tensors (``state_bytes``), map points and instances, keyframes, passes, cumulative wall and
+  CPU time (the process's; steadier than wall time on shared cores), keyframes per second
+  of each, and the per-frame latency of ``add_frame`` (median, 95th percentile, max; a
   frame that triggers a model pass pays for it).
 - ``--against DIR``: the same stream run again with the odinseg package of DIR (e.g. a
   worktree of the commit before a change: ``git worktree add /tmp/base HEAD~1``), in its own
@@ -117,19 +118,20 @@ def measure_stream(checkpoints: list[int], height: int, width: int, scan: str = 
 
     stream = StreamingSegmenter(_segmenter(model=model))
     rows = []
-    seconds = 0.0  # in the stream only, not in rendering the frames
+    seconds = cpu_seconds = 0.0  # in the stream only, not in rendering the frames
     latencies = []
     wanted = sorted(set(checkpoints))
     for i, frame in enumerate(room_frames(wanted[-1], height, width, scan)):
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         stream.add_frame(*frame, frame_id=i)
         if i + 1 in wanted:
             result = stream.instances()
         latencies.append(time.perf_counter() - start)
         seconds += latencies[-1]
+        cpu_seconds += time.process_time() - cpu_start
         if i + 1 in wanted:
             ms = np.array(latencies) * 1000
-            rows.append({"frames": i + 1, "seconds": seconds,
+            rows.append({"frames": i + 1, "seconds": seconds, "cpu_seconds": cpu_seconds,
                          "peak_mb": _status_kb("VmHWM") / 1024, "rss_mb": _status_kb("VmRSS") / 1024,
                          "state_mb": stream.state_bytes() / 2**20, "keyframes": stream.num_keyframes,
                          "passes": stream.num_updates, "map_points": result.num_points,
@@ -173,7 +175,7 @@ def _child(call: str, code_root: Path | None = None):
 def _print_stream(title: str, rows: list[dict], one_pass: dict) -> None:
     print(title)
     print(f"{'frames':>6} | {'peak MB':>7} {'rss MB':>7} {'state MB':>8} {'map pts':>8} {'inst':>5} "
-          f"{'kf':>4} {'passes':>6} {'s':>6} {'kf/s':>5} {'ms/frame p50 p95 max':>21} | "
+          f"{'kf':>4} {'passes':>6} {'s':>6} {'kf/s':>5} {'cpu s':>6} {'kf/cpu s':>8} {'ms/frame p50 p95 max':>21} | "
           f"{'one-pass peak MB':>16} {'s':>6}")
     for row in rows:
         base = one_pass.get(row["frames"])
@@ -183,11 +185,13 @@ def _print_stream(title: str, rows: list[dict], one_pass: dict) -> None:
                         else f"{'-':>21}")
         print(f"{row['frames']:>6} | {row['peak_mb']:>7.0f} {row['rss_mb']:>7.0f} {row['state_mb']:>8.1f} "
               f"{row['map_points']:>8} {row['instances']:>5} {row['keyframes']:>4} {row['passes']:>6} "
-              f"{row['seconds']:>6.1f} {row['keyframes'] / row['seconds']:>5.2f} {latency_text} | {base_text}")
+              f"{row['seconds']:>6.1f} {row['keyframes'] / row['seconds']:>5.2f} {row['cpu_seconds']:>6.1f} "
+              f"{row['keyframes'] / row['cpu_seconds']:>8.2f} {latency_text} | {base_text}")
     first, last = rows[0], rows[-1]
     print(f"  peak memory x{last['peak_mb'] / first['peak_mb']:.2f}, state x{last['state_mb'] / first['state_mb']:.2f}, "
           f"map points x{last['map_points'] / first['map_points']:.2f}, time per keyframe "
           f"x{(last['seconds'] / last['keyframes']) / (first['seconds'] / first['keyframes']):.2f} "
+          f"(CPU x{(last['cpu_seconds'] / last['keyframes']) / (first['cpu_seconds'] / first['keyframes']):.2f}) "
           f"from {first['frames']} to {last['frames']} frames")
 
 
