@@ -435,3 +435,39 @@ def test_one_pass_of_a_real_model_becomes_the_map():
     assert torch.equal(result.masks, masks[keep])
     torch.testing.assert_close(result.scores, scores[keep].float())
     assert torch.equal(result.instance_ids, torch.cumsum(nonempty.long(), 0)[keep])  # ids in row order
+
+
+def test_superpoints_are_computed_once_per_keyframe():
+    """keyframe_segments: a keyframe's new map points get their superpoints when it adds them
+    (exactly segment_points of those points then); a window's segments never straddle two
+    keyframes' additions and are numbered 0..S-1; off, the window carries none (the
+    Segmenter computes them on the window's points)."""
+    from odinseg.geometry import segment_points
+    from odinseg.inference.api import Segmenter, SegmenterConfig
+    from odinseg.model.odin import ODIN
+    from odinseg.model.presets import odin_tiny
+
+    torch.manual_seed(0)
+    segmenter = Segmenter(ODIN(odin_tiny(num_classes=20)), scannet20(), config=SegmenterConfig(short_edge=None))
+    every = KeyframeConfig(min_translation=0.0, min_rotation_deg=0.0, max_overlap=1.0)
+    stream = StreamingSegmenter(segmenter, StreamingConfig(window=4, update_every=4, keyframes=every))
+    starts = []
+    for i, frame in enumerate(room.frames(3, (36, 48), frames_per_loop=12)):
+        starts.append(len(stream.map))
+        assert stream.add_frame(*frame, frame_id=i) == "keyframe"
+        points, colors, normals = stream.map.points(torch.arange(starts[-1], len(stream.map)))
+        expected = segment_points(points, normals, colors)
+        added = stream._segments.data[starts[-1]:, 0]
+        assert torch.equal(added - added.min(), expected)
+    scene = stream.window_scene()
+    local = stream._local()
+    keyframe_of_point = torch.bucketize(local, torch.tensor(starts[1:]), right=True)
+    segments = scene.segments
+    assert torch.equal(torch.unique(segments), torch.arange(int(segments.max()) + 1))
+    for segment in torch.unique(segments):
+        assert torch.unique(keyframe_of_point[segments == segment]).numel() == 1
+    plain = StreamingSegmenter(segmenter, StreamingConfig(window=4, update_every=4, keyframes=every,
+                                                          keyframe_segments=False))
+    for i, frame in enumerate(room.frames(2, (36, 48), frames_per_loop=12)):
+        plain.add_frame(*frame, frame_id=i)
+    assert plain.window_scene().segments is None

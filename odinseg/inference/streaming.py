@@ -13,7 +13,8 @@ mapped); only keyframes are kept. A keyframe's pixels are pooled into the map's 
 depth-edge pixels, :func:`odinseg.geometry.depth_edges.depth_edge_pixels`, which lie between
 surfaces; map points keep their index as the map grows). After every ``update_every`` new
 keyframes the model runs once on the last ``window`` keyframes, predicting on the map points
-those keyframes see. The window's instances are matched to the map's instances of the same
+those keyframes see (their superpoints computed once, when a keyframe adds them to the map,
+``keyframe_segments``). The window's instances are matched to the map's instances of the same
 class by 3D mask IoU on those points that the map instance has observed before (Hungarian,
 scipy ``linear_sum_assignment``, accepted above ``match_iou``): a matched map instance keeps
 its id and its mask becomes the per-point majority vote of every window it was matched in;
@@ -32,7 +33,8 @@ only the instances whose observed points meet the window's points, so its cost f
 window, not the map. The counters equal dense [instances x points] ones exactly (a row that
 reaches 254 observations is halved, rounding up, as before). The map holds 184 bytes per 2 cm
 voxel (key, sorted key and order, xyz/rgb/normal/count sums in float64, 20 semantic sums in
-float32) plus 10 bytes per (instance, observed point): bounded by the mapped area, not the
+float32; 192 with its superpoint id), up to twice that while the buffers grow, plus 10 bytes
+per (instance, observed point): bounded by the mapped area, not the
 frame count; once an area is covered no frame there becomes a keyframe and nothing grows.
 
 Bad input, per frame (the returned status names it and ``skipped`` counts it):
@@ -84,7 +86,9 @@ class StreamingConfig:
     above this merge (None = never); prune_points / prune_score: map instances whose mask has
     fewer points / whose score is lower are dropped (0 / None = never); edge_incidence_deg:
     depth-edge pixels (steeper than this incidence, see depth_edge_pixels) stay out of the
-    map (None = keep every pixel); max_jump / jump_patience: pose-jump handling."""
+    map (None = keep every pixel); keyframe_segments: superpoints are computed once per
+    keyframe on the map points it adds and kept (False: on all of a window's points at every
+    pass, as segment_scene does); max_jump / jump_patience: pose-jump handling."""
 
     window: int = 8
     update_every: int = 2
@@ -95,6 +99,7 @@ class StreamingConfig:
     prune_points: int = 20
     prune_score: float | None = 0.05
     edge_incidence_deg: float | None = 80.0
+    keyframe_segments: bool = True
     max_jump: float = 1.0
     jump_patience: int = 3
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
@@ -351,6 +356,8 @@ class StreamingSegmenter:
         self.num_pruned = 0  # map instances dropped
         self._tracks: list[_Track] = []  # creation order
         self._semantic = _Rows(len(self.segmenter.classes), torch.float32)  # [M,C] summed class scores
+        self._segments = _Rows(1, torch.int64)  # [M,1] superpoint of each map point (keyframe_segments)
+        self._next_segment = 0
         self._next_instance = 1
         self._cached: SceneInstances | None = None
 
@@ -420,12 +427,32 @@ class StreamingSegmenter:
         self._window.append(_Keyframe(view=view, points=torch.unique(self.map.insert(rows)),
                                       frame_id=self._last_id))
         self._semantic.extend(len(self.map) - self._semantic.length)
+        if self._keyframe_segments:
+            self._segment_new_points()
         self.num_keyframes += 1
         self._pending += 1
         self._cached = None
         if self._pending >= self.config.update_every:
             self.update()
         return KEYFRAME
+
+    @property
+    def _keyframe_segments(self) -> bool:
+        return self.config.keyframe_segments and bool(getattr(self.segmenter.config, "superpoints", False))
+
+    def _segment_new_points(self) -> None:
+        """Superpoints of the map points the last keyframe added (their ids follow the earlier
+        keyframes'), kept for every later pass."""
+        from odinseg.geometry import segment_points
+
+        start = self._segments.length
+        if start == len(self.map):
+            return
+        points, colors, normals = self.map.points(torch.arange(start, len(self.map)))
+        segments = segment_points(points, normals, colors) + self._next_segment
+        self._segments.extend(len(self.map) - start)
+        self._segments.data[start:, 0] = segments
+        self._next_segment = int(segments.max()) + 1
 
     def _skip(self, reason: str) -> str:
         self.skipped[reason] += 1
@@ -444,11 +471,15 @@ class StreamingSegmenter:
         (``local``, from :meth:`_local` when None)."""
         local = self._local() if local is None else local
         points, colors, normals = self.map.points(local)
+        segments = None
+        if self._keyframe_segments:  # numbered 0..S-1 by their first point, as segment_points does
+            segments = torch.unique(self._segments.data[local, 0], return_inverse=True)[1]
         views = [k.view for k in self._window]
         return Scene(rgb=torch.cat([v.rgb for v in views]), depth=torch.cat([v.depth for v in views]),
                      intrinsics=torch.cat([v.intrinsics for v in views]),
                      cam_to_world=torch.cat([v.cam_to_world for v in views]), points=points,
-                     colors=colors, normals=normals, frame_ids=self.frame_ids, scene_id=self.scene_id)
+                     colors=colors, normals=normals, segments=segments, frame_ids=self.frame_ids,
+                     scene_id=self.scene_id)
 
     def update(self) -> None:
         """Run the model on the window now and merge its instances into the map."""
@@ -570,7 +601,8 @@ class StreamingSegmenter:
 
     def state_bytes(self) -> int:
         """Bytes of tensors this stream holds (keyframes, map, coverage, instances)."""
-        total = self.map.nbytes() + self._semantic.nbytes() + sum(t.nbytes() for t in self._tracks)
+        total = self.map.nbytes() + self._semantic.nbytes() + self._segments.nbytes()
+        total += sum(t.nbytes() for t in self._tracks)
         total += self.selector.covered.numel() * self.selector.covered.element_size()
         for keyframe in self._window:
             total += sum(t.numel() * t.element_size() for t in (keyframe.points, keyframe.view.rgb,
