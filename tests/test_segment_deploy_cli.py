@@ -102,3 +102,6 @@ def test_stream_outputs_say_what_they_hold(tmp_path, checkpoint, scene, capsys, 
     assert "--rerun: expected a file" in one_line_error(capsys) and not (tmp_path / "c").exists()
     instance_field = PlyData.read(str(out / "instances.ply"))["vertex"]["instance"]
     assert set(np.unique(instance_field).tolist()) <= {0} | {item["id"] for item in data["instances"]}
+    listed = [line.split() for line in printed.splitlines()
+              if line.strip().endswith(" points") and line.split()[0].isdigit()]
+    assert listed and [int(row[0]) for row in listed] == [item["id"] for item in data["instances"]][:len(listed)]

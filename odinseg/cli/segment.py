@@ -258,8 +258,9 @@ def summarize_scene(result, min_score: float, shown: int = 10) -> list[str]:
     if strong.num_instances:
         lines.append("   id label            score  points (each point to its best instance, as in "
                      "instances.ply and the viewer)")
+    ids = strong.ids().tolist()  # the ids of predictions.json and instances.ply (a stream's persistent ones)
     for k, (name, score) in enumerate(zip(strong.label_names()[:shown], strong.scores.tolist())):
-        lines.append(f"  {k + 1:3d} {name:<16} {score:.2f}  {counts[k]} points")
+        lines.append(f"  {ids[k]:3d} {name:<16} {score:.2f}  {counts[k]} points")
     if strong.num_instances > shown:
         lines.append(f"  ... {strong.num_instances - shown} more")
     return lines
