@@ -102,6 +102,21 @@ def test_stream_outputs_say_what_they_hold(tmp_path, checkpoint, scene, capsys, 
     assert "--rerun: expected a file" in one_line_error(capsys) and not (tmp_path / "c").exists()
     instance_field = PlyData.read(str(out / "instances.ply"))["vertex"]["instance"]
     assert set(np.unique(instance_field).tolist()) <= {0} | {item["id"] for item in data["instances"]}
-    listed = [line.split() for line in printed.splitlines()
-              if line.strip().endswith(" points") and line.split()[0].isdigit()]
-    assert listed and [int(row[0]) for row in listed] == [item["id"] for item in data["instances"]][:len(listed)]
+
+
+def test_summary_lists_the_written_ids():
+    """The terminal's id column is the id of predictions.json / instances.ply: k + 1, or a
+    stream's persistent id."""
+    import dataclasses
+
+    import torch
+
+    from odinseg.cli.segment import summarize_scene
+    from test_inference_outputs import random_result
+
+    result = random_result()
+    result = result.select(torch.argsort(-result.scores, stable=True))  # descending, as results are
+    persistent = dataclasses.replace(result, instance_ids=torch.tensor([41, 7, 3, 19, 5, 2]))
+    for shown, ids in ((result, list(range(1, 7))), (persistent, [41, 7, 3, 19, 5, 2])):
+        rows = [line.split() for line in summarize_scene(shown, 0.0)[2:]]
+        assert [int(row[0]) for row in rows] == ids
