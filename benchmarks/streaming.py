@@ -2,10 +2,11 @@
 
     python benchmarks/streaming.py --data DIR [--scenes N] [--max-frames F] [--no-offline] [--json OUT]
     python benchmarks/streaming.py --synth 2 --frames 120 [--seed 7]   # writes a dataset first
+    python benchmarks/streaming.py --data DIR --option merge_iou=null   # a StreamingConfig field changed
 
 DIR is a dataset written by ``odinseg synth`` (ScanNet layout with ground-truth instance ids).
 Each scene's frames go one at a time through ``StreamingSegmenter`` with the shipped model
-(default ``StreamingConfig``). After every model pass the map is scored against the GT of its
+(default ``StreamingConfig``; ``--option KEY=VALUE``, VALUE as JSON, changes a field). After every model pass the map is scored against the GT of its
 points (the nearest mesh vertex within 5 cm, :mod:`odinseg.evaluation.streaming`): id
 switches, fragmentation (ids per GT object), matched fraction. The final map is scored with
 the ScanNet instance evaluator (AP, AP50, AP25 on the map points). Offline reference: the
@@ -38,7 +39,7 @@ def _scene_gt(folder: Path, scene):
 
 
 def run_scene(folder: Path, segmenter, *, stream: bool = True, offline: bool = True,
-              max_frames: int | None = None) -> dict:
+              max_frames: int | None = None, config=None) -> dict:
     from odinseg.data import read_scannet_scene
     from odinseg.evaluation import scannet_benchmark
 
@@ -48,7 +49,7 @@ def run_scene(folder: Path, segmenter, *, stream: bool = True, offline: bool = T
     benchmark = scannet_benchmark()
     row = {"scene": scene.scene_id, "frames": scene.num_views}
     if stream:
-        row.update(_stream_scene(scene, segmenter, vertices, vertex_gt, benchmark))
+        row.update(_stream_scene(scene, segmenter, vertices, vertex_gt, benchmark, config))
     if offline:
         row.update(_offline_scene(scene, segmenter, vertices, vertex_gt, benchmark))
     return row
@@ -65,11 +66,11 @@ def _ap(benchmark, scene_id, result, vertices, vertex_gt, prefix=""):
     return {f"{prefix}ap": ap["all_ap"], f"{prefix}ap50": ap["all_ap_50%"], f"{prefix}ap25": ap["all_ap_25%"]}
 
 
-def _stream_scene(scene, segmenter, vertices, vertex_gt, benchmark) -> dict:
+def _stream_scene(scene, segmenter, vertices, vertex_gt, benchmark, config=None) -> dict:
     from odinseg.evaluation.streaming import IdentityMetrics, points_ground_truth
     from odinseg.inference.streaming import StreamingSegmenter
 
-    stream = StreamingSegmenter(segmenter, scene_id=scene.scene_id)
+    stream = StreamingSegmenter(segmenter, config, scene_id=scene.scene_id)
     metrics = IdentityMetrics(benchmark)
     frame_ids = scene.frame_ids or list(range(scene.num_views))
     seconds = 0.0
@@ -114,8 +115,17 @@ def main() -> None:
     parser.add_argument("--no-offline", action="store_true", help="skip the offline segment_scene reference")
     parser.add_argument("--no-stream", action="store_true", help="only the offline reference")
     parser.add_argument("--max-frames", type=int, default=None, help="the first N frames of each scene")
+    parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                        help="a StreamingConfig field for the stream, VALUE as JSON (repeatable)")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
+    from odinseg.inference.streaming import StreamingConfig
+
+    fields = {}
+    for text in args.option:
+        key, _, value = text.partition("=")
+        fields[key] = json.loads(value)
+    config = StreamingConfig(**fields)
     import torch
 
     import odinseg
@@ -139,7 +149,7 @@ def main() -> None:
     rows = []
     for folder in folders:
         rows.append(run_scene(folder, segmenter, stream=not args.no_stream, offline=not args.no_offline,
-                              max_frames=args.max_frames))
+                              max_frames=args.max_frames, config=config))
         print(json.dumps(rows[-1]), flush=True)
     print(f"shipped model, {platform.machine()}, torch threads {torch.get_num_threads()}")
     print(f"{'scene':<14} {'frames':>6} {'kf':>4} {'passes':>6} {'frames/s':>8} {'id sw':>5} {'frag':>5} "
@@ -152,7 +162,8 @@ def main() -> None:
                     f"{r['ap25']:>6.3f}") if "ap" in r else f"{'':>62}"
         print(f"{r['scene']:<14} {r['frames']:>6} {streamed} | {offline}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"machine": platform.platform(), "rows": rows}, indent=1) + "\n")
+        Path(args.json).write_text(json.dumps({"machine": platform.platform(), "options": fields, "rows": rows},
+                                              indent=1) + "\n")
 
 
 if __name__ == "__main__":
