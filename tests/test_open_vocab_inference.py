@@ -110,6 +110,7 @@ def test_streaming_uses_the_chosen_classes(chosen):
     scene = room_scene(num_views=2, hw=(36, 48))
     every_frame = KeyframeConfig(min_translation=0.0, min_rotation_deg=0.0, max_overlap=1.0)
     stream = StreamingSegmenter(chosen, StreamingConfig(window=2, update_every=2, new_score=0.0, min_points=1,
+                                                        merge_iou=None, prune_points=0, prune_score=None,
                                                         keyframes=every_frame))
     for v in range(2):
         stream.add_frame(scene.rgb[v], scene.depth[v], scene.intrinsics[v], scene.cam_to_world[v])
