@@ -110,9 +110,9 @@ def test_summary_lists_the_written_ids():
     import dataclasses
 
     import torch
+    from test_inference_outputs import random_result
 
     from odinseg.cli.segment import summarize_scene
-    from test_inference_outputs import random_result
 
     result = random_result()
     result = result.select(torch.argsort(-result.scores, stable=True))  # descending, as results are

@@ -8,8 +8,8 @@ import itertools
 import math
 import sys
 import warnings
-from types import SimpleNamespace
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -21,8 +21,8 @@ from odinseg.evaluation import InstanceEvaluator, scannet_benchmark
 from odinseg.evaluation.streaming import IdentityMetrics
 from odinseg.geometry.depth_edges import depth_edge_pixels
 from odinseg.geometry.sensor_cloud import sensor_cloud_reference
-from odinseg.inference.keyframes import KeyframeConfig, KeyframeSelector, pose_distance
 from odinseg.inference import streaming
+from odinseg.inference.keyframes import KeyframeConfig, KeyframeSelector, pose_distance
 from odinseg.inference.streaming import StreamingConfig, StreamingSegmenter, match_instances
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -215,7 +215,7 @@ def test_track_counters_add_like_dense_rows(monkeypatch):
         row_votes[points.numpy()], row_seen[points.numpy()] = votes.numpy(), seen.numpy()
         return row_votes, row_seen
 
-    for trial in range(20):
+    for _ in range(20):
         points = torch.from_numpy(np.sort(rng.choice(200, 60, replace=False)))
         seen = torch.from_numpy(rng.integers(1, 9, 60)).to(torch.uint8)
         votes = (seen.float() * torch.from_numpy(rng.random(60))).floor().to(torch.uint8)
