@@ -111,6 +111,9 @@ def deployment_config(args: argparse.Namespace):
     if args.rerun is not None:
         from odinseg.inference.rerun_export import require_rerun
 
+        if Path(args.rerun).resolve() == Path(args.out).resolve():
+            raise InputError(f"--rerun: expected a file for the recording, got the output folder {args.rerun}")
+
         require_rerun("--rerun")
     return OutputConfig(min_points=args.min_points, non_overlapping=args.non_overlapping,
                         instance_plys=args.instance_plys, panoptic=args.panoptic,
@@ -135,15 +138,19 @@ def segment_stream(args: argparse.Namespace, source: Path, options: dict, stagin
     print(segmenter.describe_model_size(*frames.hw))
     result, stream = stream_frames(frames, segmenter, scene_id=frames.scene_id, progress=True)
     result = result.filter(args.score_threshold)
+    # no ScanNet files: the map's points are not the mesh vertices `odinseg eval` scores
     write_scene_outputs(result, None, staging, min_score=args.min_score, max_overlays=args.max_overlays,
-                        submission=True, config=config)
-    lines = [*summarize_scene(result, args.min_score), summarize_stream(stream),
-             "targets: the streaming map's 2 cm sensor point cloud"]
+                        submission=False, config=config)
+    deployed = result.deployable(min_points=config.min_points, non_overlapping=config.non_overlapping)
+    lines = [*summarize_scene(deployed, args.min_score), summarize_stream(stream),
+             f"targets: the stream's map, {result.num_points} points (2 cm voxels of the keyframes' depth)",
+             "scannet/: not written (the map's points are not the mesh vertices `odinseg eval` scores; "
+             "predictions.json and instances.ply hold the map)"]
     if args.rerun is not None:
         from odinseg.inference.rerun_export import write_rerun
 
-        deployed = result.deployable(min_points=config.min_points, non_overlapping=config.non_overlapping)
-        lines.append(f"rerun: {write_rerun(deployed, args.rerun, min_score=args.min_score)}")
+        write_rerun(deployed, staged_path(args.rerun, args.out, staging), min_score=args.min_score)
+        lines.append(f"rerun: {args.rerun}")
     return lines
 
 
@@ -211,6 +218,9 @@ def staged_output(out: str | Path, *, overwrite: bool) -> Iterator[Path]:
         raise InputError(f"{out}: already exists and is not empty (pass --overwrite to replace it)")
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    umask = os.umask(0)  # mkdtemp makes 0700; OUT gets what mkdir would give it
+    os.umask(umask)
+    staging.chmod(0o777 & ~umask)
     try:
         yield staging
     except BaseException:
@@ -223,6 +233,18 @@ def staged_output(out: str | Path, *, overwrite: bool) -> Iterator[Path]:
         shutil.rmtree(old, ignore_errors=True)
     else:
         staging.rename(out)
+
+
+def staged_path(path: str | Path, out: str | Path, staging: Path) -> Path:
+    """Where to write a file the user asked for at ``path`` while outputs are staged: inside
+    ``staging`` when ``path`` lies inside ``out`` (so it survives the replacement of
+    ``out``), else ``path`` itself."""
+    path = Path(path)
+    try:
+        inside = path.resolve().relative_to(Path(out).resolve())
+    except ValueError:
+        return path
+    return staging / inside
 
 
 def class_names_option(args: argparse.Namespace) -> list[str] | None:
@@ -280,8 +302,9 @@ def summarize_scene(result, min_score: float, shown: int = 10) -> list[str]:
     if strong.num_instances:
         lines.append("   id label            score  points (each point to its best instance, as in "
                      "instances.ply and the viewer)")
+    ids = strong.ids().tolist()  # the ids of predictions.json and instances.ply (a stream's persistent ones)
     for k, (name, score) in enumerate(zip(strong.label_names()[:shown], strong.scores.tolist())):
-        lines.append(f"  {k + 1:3d} {name:<16} {score:.2f}  {counts[k]} points")
+        lines.append(f"  {ids[k]:3d} {name:<16} {score:.2f}  {counts[k]} points")
     if strong.num_instances > shown:
         lines.append(f"  ... {strong.num_instances - shown} more")
     return lines
@@ -373,13 +396,14 @@ def run(args: argparse.Namespace) -> int:
                 raise
             write_scene_outputs(result, scene.rgb, staging, min_score=args.min_score,
                                 max_overlays=args.max_overlays, submission=bool(scene.scene_id), config=config)
-            lines = [*summarize_scene(result, args.min_score), describe_targets(scene, source, kind, args.no_mesh)]
+            deployed = result.deployable(min_points=config.min_points, non_overlapping=config.non_overlapping)
+            lines = [*summarize_scene(deployed, args.min_score), describe_targets(scene, source, kind, args.no_mesh)]
             if args.rerun is not None:
                 from odinseg.inference.rerun_export import write_rerun
 
-                deployed = result.deployable(min_points=config.min_points,
-                                             non_overlapping=config.non_overlapping)
-                lines.append(f"rerun: {write_rerun(deployed, args.rerun, scene=scene, min_score=args.min_score)}")
+                write_rerun(deployed, staged_path(args.rerun, args.out, staging), scene=scene,
+                            min_score=args.min_score)
+                lines.append(f"rerun: {args.rerun}")
     print("\n".join(lines))
     out = Path(args.out)
     print(f"wrote {out}/: " + ", ".join(sorted(p.name + ("/" if p.is_dir() else "") for p in out.iterdir())))
