@@ -36,15 +36,21 @@ def _seeded_weights():
     return module
 
 
-@pytest.fixture(scope="module")
-def official():
+def load_official(path: Path) -> dict:
+    """A Mask2Former parity fixture: its tensors, the official state dict's manifest (key ->
+    shape, in order), the unpadded image size and the metadata."""
     from safetensors import safe_open
     from safetensors.torch import load_file
 
-    with safe_open(str(FIXTURE), "pt") as handle:
+    with safe_open(str(path), "pt") as handle:
         meta = handle.metadata()
-    return {"tensors": load_file(str(FIXTURE)), "manifest": json.loads(meta["manifest"]),
+    return {"tensors": load_file(str(path)), "manifest": json.loads(meta["manifest"]),
             "image_hw": tuple(json.loads(meta["image_hw"])), "meta": meta}
+
+
+@pytest.fixture(scope="module")
+def official():
+    return load_official(FIXTURE)
 
 
 @pytest.fixture(scope="module")

@@ -13,13 +13,12 @@ class and mask logits of all 10 decoder outputs and the final instances in fp32.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from test_mask2former_parity import _seeded_weights
+from test_mask2former_parity import _seeded_weights, load_official
 
 FIXTURE = Path(__file__).parent / "fixtures" / "mask2former_swin_b_official_parity.safetensors"
 # measured: class logits 3.1e-6, mask logits 3.4e-5 (values up to 21), scores 5.1e-7; the
@@ -30,13 +29,7 @@ TOLERANCE = 1e-4
 
 @pytest.fixture(scope="module")
 def official():
-    from safetensors import safe_open
-    from safetensors.torch import load_file
-
-    with safe_open(str(FIXTURE), "pt") as handle:
-        meta = handle.metadata()
-    return {"tensors": load_file(str(FIXTURE)), "manifest": json.loads(meta["manifest"]),
-            "image_hw": tuple(json.loads(meta["image_hw"])), "meta": meta}
+    return load_official(FIXTURE)
 
 
 @pytest.fixture(scope="module")
