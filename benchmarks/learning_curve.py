@@ -55,7 +55,7 @@ def main(argv=None) -> Path:
                      label=f"validation {name}")
         axes[1].plot([p["samples"] for p in points], [p[key] for p in points], marker="o", ms=3,
                      label=f"validation {name}")
-    for k, (label, cpu_s, *scores) in enumerate(heldout):
+    for label, cpu_s, *scores in heldout:
         for score, marker in zip(scores, ("s", "D", "^")):
             axes[0].scatter([cpu_s / 3600], [score], marker=marker, color="black", s=30, zorder=3)
         axes[0].annotate(label, (cpu_s / 3600, scores[1]), textcoords="offset points", xytext=(4, 6), fontsize=8)
