@@ -113,6 +113,51 @@ def near_zero(logits: torch.Tensor) -> torch.Tensor:
     return (logits.abs() <= TOL).any(0)
 
 
+def assert_class_logits_match(class_logits: torch.Tensor, reference: torch.Tensor, rows: torch.Tensor) -> None:
+    """Ours [L,Q,C+1] (our class order) against the official [L,Q,C+1] (official row order)."""
+    assert class_logits.shape == reference.shape == (10, 100, 21)
+    assert (class_logits[..., :-1] - reference[..., rows]).abs().max() <= TOL
+    assert (class_logits[..., -1] - reference[..., -1]).abs().max() <= TOL
+
+
+def assert_3d_logits_match(ours_3d, tensors, rows) -> None:
+    """Class logits and per-target-point mask logits of every decoder output: the official
+    segments' logits broadcast to points vs ours gathered through point_to_token."""
+    assert_class_logits_match(ours_3d.class_logits[:, 0], tensors["3d.class_logits"], rows)
+    reference_masks = tensors["3d.segment_mask_logits"][..., tensors["3d.point_to_segment"]]  # [L,Q,M]
+    masks = ours_3d.mask_logits[0][..., ours_3d.point_to_token[0]]
+    assert masks.shape == reference_masks.shape
+    assert (masks - reference_masks).abs().max() <= TOL
+
+
+def assert_3d_final_instances_and_semantics_match(ours_3d, tensors, rows, classes) -> None:
+    """ODIN.inference_scannet_ghost (wall and floor skipped, top 100, score = class probability
+    x mean sigmoid over the mask's target points) and inference_scannet_ghost_semantic."""
+    class_logits = ours_3d.class_logits[-1, 0]
+    point_logits = ours_3d.mask_logits[0][-1][:, ours_3d.point_to_token[0]]
+    skip = [classes.ids.index(i) for i in classes.ids if i not in classes.instance_ids]
+    masks, model_classes, scores = instances_from_logits(class_logits, point_logits, ignore_classes=skip)
+    assert len(scores) == len(tensors["3d.instances.scores"]) == 100
+    assert_same_instances(rows[model_classes] + 1, masks, scores,  # 1-based rows of the 18 kept classes
+                          tensors["3d.instances.classes"], tensors["3d.instances.masks"].bool(),
+                          tensors["3d.instances.scores"])
+    semantic = semantic_from_logits(class_logits, point_logits)
+    assert torch.equal(rows[semantic], tensors["3d.semantic"])
+
+
+def assert_2d_final_instances_match(ours_2d, tensors, rows) -> None:
+    """ODIN.inference_video / prepare_2d: top 100 over all 20 classes (SKIP_CLASSES_2D unset),
+    masks bilinear to the padded size and cropped, score x mean sigmoid inside the mask."""
+    logits = image_mask_logits(ours_2d.mask_logits[-1, 0], ours_2d.padded_hw, ours_2d.image_hw)  # [Q,H,W]
+    masks, model_classes, scores = instances_from_logits(ours_2d.class_logits[-1, 0], logits.flatten(1))
+    assert len(scores) == len(tensors["2d.instances.scores"]) == 100
+    ambiguous = near_zero(logits.flatten(1))
+    assert ambiguous.float().mean() < 0.01  # measured 0.24% of the pixels (R50): not a loophole
+    assert_same_instances(rows[model_classes], masks, scores,  # prepare_2d keeps 0-based labels
+                          tensors["2d.instances.classes"], tensors["2d.instances.masks"].bool().flatten(1),
+                          tensors["2d.instances.scores"], ambiguous)
+
+
 def test_fixture_is_the_official_commit(official):
     assert official[1]["official_commit"] == "9c67a0b09f18715e1333b3c379964e2eb7b05ffd"
 
@@ -127,61 +172,25 @@ def test_convert_weights_loads_every_official_key_in_official_mode(official, con
 
 
 def test_3d_logits_of_every_decoder_output_match(official, ours_3d, rows):
-    tensors, _, _ = official
-    reference = tensors["3d.class_logits"]  # [L,Q,C+1], official row order
-    class_logits = ours_3d.class_logits[:, 0]
-    assert class_logits.shape == reference.shape == (10, 100, 21)
-    assert (class_logits[..., :-1] - reference[..., rows]).abs().max() <= TOL
-    assert (class_logits[..., -1] - reference[..., -1]).abs().max() <= TOL
-    # masks per target point: official segments broadcast to points vs ours
-    reference_masks = tensors["3d.segment_mask_logits"][..., tensors["3d.point_to_segment"]]  # [L,Q,M]
-    masks = ours_3d.mask_logits[0][..., ours_3d.point_to_token[0]]
-    assert masks.shape == reference_masks.shape
-    assert (masks - reference_masks).abs().max() <= TOL
+    assert_3d_logits_match(ours_3d, official[0], rows)
 
 
 def test_3d_final_instances_and_semantics_match(official, ours_3d, rows, converted):
-    """ODIN.inference_scannet_ghost (wall and floor skipped, top 100, score = class probability
-    x mean sigmoid over the mask's target points) and inference_scannet_ghost_semantic."""
     tensors, _, _ = official
-    classes = converted[2]
-    class_logits = ours_3d.class_logits[-1, 0]
-    point_logits = ours_3d.mask_logits[0][-1][:, ours_3d.point_to_token[0]]
-    skip = [classes.ids.index(i) for i in classes.ids if i not in classes.instance_ids]
-    masks, model_classes, scores = instances_from_logits(class_logits, point_logits, ignore_classes=skip)
-    assert len(scores) == len(tensors["3d.instances.scores"]) == 100
-    assert_same_instances(rows[model_classes] + 1, masks, scores,  # 1-based rows of the 18 kept classes
-                          tensors["3d.instances.classes"], tensors["3d.instances.masks"].bool(),
-                          tensors["3d.instances.scores"])
+    assert_3d_final_instances_and_semantics_match(ours_3d, tensors, rows, converted[2])
     assert tensors["3d.instances.masks"].any(1).sum() >= 10  # non-trivial: many non-empty masks
-    semantic = semantic_from_logits(class_logits, point_logits)
-    assert torch.equal(rows[semantic], tensors["3d.semantic"])
 
 
 def test_2d_logits_of_every_decoder_output_match(official, ours_2d, rows):
     tensors, _, _ = official
-    reference = tensors["2d.class_logits"]
-    class_logits = ours_2d.class_logits[:, 0]
-    assert class_logits.shape == reference.shape == (10, 100, 21)
-    assert (class_logits[..., :-1] - reference[..., rows]).abs().max() <= TOL
-    assert (class_logits[..., -1] - reference[..., -1]).abs().max() <= TOL
+    assert_class_logits_match(ours_2d.class_logits[:, 0], tensors["2d.class_logits"], rows)
     masks = ours_2d.mask_logits[:, 0]  # [L,Q,h,w] at stride 4 of the padded image
     assert masks.shape == tensors["2d.mask_logits"].shape == (10, 100, 8, 16)
     assert (masks - tensors["2d.mask_logits"]).abs().max() <= TOL
 
 
 def test_2d_final_instances_match(official, ours_2d, rows):
-    """ODIN.inference_video / prepare_2d: top 100 over all 20 classes (SKIP_CLASSES_2D unset),
-    masks bilinear to the padded size and cropped, score x mean sigmoid inside the mask."""
-    tensors, _, _ = official
-    logits = image_mask_logits(ours_2d.mask_logits[-1, 0], ours_2d.padded_hw, ours_2d.image_hw)  # [Q,H,W]
-    masks, model_classes, scores = instances_from_logits(ours_2d.class_logits[-1, 0], logits.flatten(1))
-    assert len(scores) == len(tensors["2d.instances.scores"]) == 100
-    ambiguous = near_zero(logits.flatten(1))
-    assert ambiguous.float().mean() < 0.01  # measured 0.24% of the pixels: not a loophole
-    assert_same_instances(rows[model_classes], masks, scores,  # prepare_2d keeps 0-based labels
-                          tensors["2d.instances.classes"], tensors["2d.instances.masks"].bool().flatten(1),
-                          tensors["2d.instances.scores"], ambiguous)
+    assert_2d_final_instances_match(ours_2d, official[0], rows)
 
 
 def test_our_default_token_mode_does_not_reproduce_them(official, converted, rows):

@@ -21,9 +21,15 @@ import torch
 
 from odinseg.model.batch import ImageBatch
 from odinseg.model.convert import odin_class_rows
-from odinseg.model.postprocess import image_mask_logits, instances_from_logits, semantic_from_logits
 from tests.official_weights import official_state
-from tests.test_official_e2e import TOL, assert_same_instances, near_zero, scene_batch
+from tests.test_official_e2e import (
+    TOL,
+    assert_2d_final_instances_match,
+    assert_3d_final_instances_and_semantics_match,
+    assert_3d_logits_match,
+    assert_class_logits_match,
+    scene_batch,
+)
 
 FIXTURES = Path(__file__).parent / "fixtures"
 # TOL (1e-4) and SCORE_TOL (2e-4) as for R50; measured for Swin-B (tests/fixtures/README.md): ours
@@ -90,50 +96,22 @@ def test_convert_weights_loads_every_official_key_in_official_mode(official, con
 
 
 def test_3d_logits_of_every_decoder_output_match(official, ours_3d, rows):
-    tensors = official[0]
-    reference = tensors["3d.class_logits"]
-    class_logits = ours_3d.class_logits[:, 0]
-    assert class_logits.shape == reference.shape == (10, 100, 21)
-    assert (class_logits[..., :-1] - reference[..., rows]).abs().max() <= TOL
-    assert (class_logits[..., -1] - reference[..., -1]).abs().max() <= TOL
-    reference_masks = tensors["3d.segment_mask_logits"][..., tensors["3d.point_to_segment"]]  # [L,Q,M]
-    masks = ours_3d.mask_logits[0][..., ours_3d.point_to_token[0]]
-    assert masks.shape == reference_masks.shape
-    assert (masks - reference_masks).abs().max() <= TOL
+    assert_3d_logits_match(ours_3d, official[0], rows)
 
 
 def test_3d_final_instances_and_semantics_match(official, ours_3d, rows, converted):
     tensors = official[0]
-    classes = converted[2]
-    class_logits = ours_3d.class_logits[-1, 0]
-    point_logits = ours_3d.mask_logits[0][-1][:, ours_3d.point_to_token[0]]
-    skip = [classes.ids.index(i) for i in classes.ids if i not in classes.instance_ids]
-    masks, model_classes, scores = instances_from_logits(class_logits, point_logits, ignore_classes=skip)
-    assert len(scores) == len(tensors["3d.instances.scores"]) == 100
-    assert_same_instances(rows[model_classes] + 1, masks, scores, tensors["3d.instances.classes"],
-                          tensors["3d.instances.masks"].bool(), tensors["3d.instances.scores"])
+    assert_3d_final_instances_and_semantics_match(ours_3d, tensors, rows, converted[2])
     assert tensors["3d.instances.masks"].unique(dim=0).shape[0] >= 50  # non-trivial: 80 distinct masks
-    assert torch.equal(rows[semantic_from_logits(class_logits, point_logits)], tensors["3d.semantic"])
 
 
 def test_2d_logits_match(official, ours_2d, rows):
     tensors = official[0]
-    reference = tensors["2d.class_logits"]
-    class_logits = ours_2d.class_logits[:, 0]
-    assert class_logits.shape == reference.shape == (10, 100, 21)
-    assert (class_logits[..., :-1] - reference[..., rows]).abs().max() <= TOL
-    assert (class_logits[..., -1] - reference[..., -1]).abs().max() <= TOL
+    assert_class_logits_match(ours_2d.class_logits[:, 0], tensors["2d.class_logits"], rows)
     masks = ours_2d.mask_logits[-1, 0]  # [Q,h,w] at stride 4 of the padded image
     assert masks.shape == tensors["2d.final_mask_logits"].shape == (100, 8, 16)
     assert (masks - tensors["2d.final_mask_logits"]).abs().max() <= TOL
 
 
 def test_2d_final_instances_match(official, ours_2d, rows):
-    tensors = official[0]
-    logits = image_mask_logits(ours_2d.mask_logits[-1, 0], ours_2d.padded_hw, ours_2d.image_hw)  # [Q,H,W]
-    masks, model_classes, scores = instances_from_logits(ours_2d.class_logits[-1, 0], logits.flatten(1))
-    assert len(scores) == len(tensors["2d.instances.scores"]) == 100
-    ambiguous = near_zero(logits.flatten(1))
-    assert ambiguous.float().mean() < 0.01
-    assert_same_instances(rows[model_classes], masks, scores, tensors["2d.instances.classes"],
-                          tensors["2d.instances.masks"].bool().flatten(1), tensors["2d.instances.scores"], ambiguous)
+    assert_2d_final_instances_match(ours_2d, official[0], rows)
