@@ -73,7 +73,7 @@ def main(argv=None) -> dict:
     rows = []
     for key in synthetic:
         s, r = summary(synthetic[key]), summary(real.get(key, []))
-        ratio = s["median"] / r["median"] if r["median"] not in (0.0,) and math.isfinite(r["median"]) else float("nan")
+        ratio = s["median"] / r["median"] if r["median"] != 0 and math.isfinite(r["median"]) else float("nan")
         rows.append({"statistic": key, "synthetic": s, "real": r, "ratio": ratio})
     rows.sort(key=lambda row: -abs(math.log(row["ratio"])) if math.isfinite(row["ratio"]) and row["ratio"] > 0
               else 0.0)

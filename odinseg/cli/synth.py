@@ -83,21 +83,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace):
     """The SynthConfig the command-line arguments describe (validated)."""
     from odinseg.data.synthetic import LayoutConfig, SensorConfig, SynthConfig
+    from odinseg.data.synthetic.sensor import KINECT_REGISTRATION_BORDER
+    from odinseg.errors import InputError
 
     sensor = SensorConfig.clean() if args.clean else SensorConfig()
     for flag, _, *settings in _SENSOR_FLAGS:
         if getattr(args, flag.lstrip("-").replace("-", "_")):
             for name, value in settings:
                 setattr(sensor, name, value)
-    from odinseg.errors import InputError
-
     shadow = float(getattr(args, "projector_shadow", 0.0))
     if not shadow >= 0:
         raise InputError(f"--projector-shadow: expected a baseline in metres >= 0, got {shadow}")
     sensor.projector_baseline_m = shadow
     if getattr(args, "registration_border", False):
-        from odinseg.data.synthetic.sensor import KINECT_REGISTRATION_BORDER
-
         sensor.registration_border = KINECT_REGISTRATION_BORDER
     from odinseg.data.synthetic.apartment import ApartmentConfig
 

@@ -121,12 +121,8 @@ def border_mask(hw: tuple[int, int], border: tuple[float, float, float, float]) 
     height, each rounded to whole pixels."""
     h, w = hw
     left, right, top, bottom = (int(round(share * size)) for share, size in zip(border, (w, w, h, h)))
-    mask = np.zeros((h, w), dtype=bool)
-    mask[:, :left] = True
-    mask[:, w - right:w if right else 0] = True
-    mask[:top] = True
-    mask[h - bottom:h if bottom else 0] = True
-    return mask
+    rows, cols = np.arange(h)[:, None], np.arange(w)[None, :]
+    return (cols < left) | (cols >= w - right) | (rows < top) | (rows >= h - bottom)
 
 
 def sensor_depth(depth: np.ndarray, incidence: np.ndarray, rng: np.random.Generator,
