@@ -224,12 +224,12 @@ def _reference_mlp(block, v):
     return torch.relu(h * norm.weight + norm.bias) @ lin2.weight.T + lin2.bias
 
 
-@pytest.mark.parametrize("short_lists", ["first", "mask"])
-def test_short_neighbour_lists_official_fill_and_our_mask(short_lists):
-    """Two scenes of 6 and 5 voxels, k=8. "first" (official knnquery: every heap slot starts as
+@pytest.mark.parametrize("knn_rule", ["knnquery", "exact"])
+def test_short_neighbour_lists_official_fill_and_our_mask(knn_rule):
+    """Two scenes of 6 and 5 voxels, k=8. "knnquery" (official knnquery: every heap slot starts as
     (1e10, the scene's first point), so the k-n slots no point displaces hold the scene's first
     voxel, the lexicographically smallest voxel key, and each copy is one more softmax term with
-    key x_0 + pos(p_0 - p_i)); "mask": only the n real neighbours. Reference per pixel (each
+    key x_0 + pos(p_0 - p_i)); "exact": only the n real neighbours. Reference per pixel (each
     pixel its own voxel), lists by brute force, fill chosen from the keys."""
     torch.manual_seed(0)
     k, d = 8, 16
@@ -243,7 +243,7 @@ def test_short_neighbour_lists_official_fill_and_our_mask(short_lists):
     valid = torch.ones(2, 2, 3, dtype=torch.bool)
     valid[1, 1, 2] = False  # scene 1: 5 voxels
     level = build_voxel_level(xyz, valid, torch.tensor([0, 1, 2]), stride=8, voxel_size=0.1, dtype=torch.float64,
-                              short_lists=short_lists)
+                              knn_rule=knn_rule)
     assert level.num_voxels == 11
     maps = torch.randn(2, d, 2, 3, generator=gen, dtype=torch.float64)
     got = block(maps, level).permute(0, 2, 3, 1).reshape(2, 6, d)
@@ -256,7 +256,7 @@ def test_short_neighbour_lists_official_fill_and_our_mask(short_lists):
         first = min(range(n), key=lambda i: keys[i])  # the smallest key (x, then y, then z)
         assert first != 0  # the fill is the first voxel, not the first pixel
         order = torch.cdist(points, points).argsort(1)  # all n, nearest first
-        fill = torch.full((n, k - n), first if short_lists == "first" else -1)
+        fill = torch.full((n, k - n), first if knn_rule == "knnquery" else -1)
         neighbors = torch.cat([order, fill], 1)
         key_pos = _reference_mlp(block, points[neighbors.clamp(min=0)] - points[:, None])
         query_pos = _reference_mlp(block, torch.zeros(3, dtype=torch.float64))
@@ -265,13 +265,13 @@ def test_short_neighbour_lists_official_fill_and_our_mask(short_lists):
             expected = _plain_layer(layer, expected, neighbors, key_pos, query_pos, heads=4)
         torch.testing.assert_close(got[scene][rows], expected, atol=1e-9, rtol=1e-9)
         torch.testing.assert_close(got[scene][~rows], maps[scene].permute(1, 2, 0).reshape(6, d)[~rows])
-    if short_lists == "first":  # the two semantics differ here (and agree with k or more voxels)
+    if knn_rule == "knnquery":  # the two semantics differ here (and agree with k or more voxels)
         masked = build_voxel_level(xyz, valid, torch.tensor([0, 1, 2]), stride=8, voxel_size=0.1,
                                    dtype=torch.float64)
         assert (block(maps, masked) - block(maps, level)).abs().max() > 1e-2
         small = CrossViewAttention(d, 2, heads=4, ffn_dim=32, k=5).double()
         small.load_state_dict(block.state_dict())
         torch.testing.assert_close(small(maps, masked), small(maps, level), atol=0, rtol=0)
-    with pytest.raises(InputError, match="short_lists: expected 'mask' or 'first'"):
+    with pytest.raises(InputError, match="knn_rule: expected one of"):
         build_voxel_level(xyz, valid, torch.tensor([0, 1, 2]), stride=8, voxel_size=0.1, dtype=torch.float64,
-                          short_lists="copy")
+                          knn_rule="first")

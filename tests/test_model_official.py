@@ -152,7 +152,7 @@ def test_modes_differ_only_through_the_token_semantics(monkeypatch):
         import odinseg.model.odin as odin_module
 
         build = odin_module.build_voxel_level
-        monkeypatch.setattr(odin_module, "build_voxel_level", lambda *a, **kw: build(*a, **{**kw, "short_lists": "first"}))
+        monkeypatch.setattr(odin_module, "build_voxel_level", lambda *a, **kw: build(*a, **{**kw, "knn_rule": "knnquery"}))
         torch.testing.assert_close(valid_model(batch).class_logits, theirs, atol=1e-4, rtol=0)
 
 
@@ -218,9 +218,9 @@ def test_short_neighbour_lists_fill_with_the_first_voxel_only_in_official_mode()
     scene's first voxel (pointops2 knnquery), ours leaves them out (-1); tests/test_model_fusion.py
     checks both semantics against a per-token reference."""
     batch = holey_scene()
-    for mode, fill in (("official", "first"), ("valid", "mask")):
+    for mode, rule in (("official", "knnquery"), ("valid", "exact")):
         levels, _, _ = official_model(token_mode=mode)._levels(batch, (32, 64))
-        assert {level.short_lists for level in levels.values()} == {fill}
+        assert {level.knn_rule for level in levels.values()} == {rule}
         coarse = levels[32]
         neighbors = coarse.neighbors(coarse.num_voxels + 3)
         if mode == "official":

@@ -6,7 +6,7 @@ import torch
 from torch.nn import functional as F
 
 from odinseg.errors import InputError
-from odinseg.geometry.knn import knn_named
+from odinseg.geometry.knnquery import knn_with_rule
 
 __all__ = ["interpolate_idw", "idw_weights", "weighted_gather", "IDW_EPS", "WEIGHTED_GATHER"]
 
@@ -93,6 +93,7 @@ def interpolate_idw(
     dst_offsets: torch.Tensor | None = None,
     backend: str = "auto",
     impl: str = "fast",
+    rule: str = "exact",
 ) -> torch.Tensor:
     """Features at ``dst_xyz`` from the k nearest source points (ODIN's 3D "trilinear").
 
@@ -101,7 +102,10 @@ def interpolate_idw(
     neighbours that exist, normalised to sum 1 (a source at distance 0 dominates); a
     destination whose scene has no source points gets 0. Returns [M,C] in the dtype of
     ``src_feats``, differentiable w.r.t. ``src_feats`` (neighbours and weights are constants).
-    ``backend``: the kNN backend; ``impl``: the weighted gather (``weighted_gather``).
+    ``backend``: the kNN backend; ``impl``: the weighted gather (``weighted_gather``);
+    ``rule``: "exact" or "knnquery" (``odinseg.geometry.knnquery``: the official kernel's
+    lists, whose slots beyond a scene's source count hold its first source point at distance
+    1e5 and take part with weight 1 / (1e5 + 1e-8), as in the official ``interpolation``).
     """
     if src_xyz.ndim != 2:
         raise InputError(f"src_xyz: expected shape [N,3], got {list(src_xyz.shape)}")
@@ -109,8 +113,8 @@ def interpolate_idw(
             or not src_feats.is_floating_point():
         raise InputError(f"src_feats: expected a floating-point tensor [{src_xyz.shape[0]},C], "
                          f"got {src_feats.dtype} {list(src_feats.shape)}")
-    distances, indices = knn_named(
-        dst_xyz, src_xyz, k, query_offsets=dst_offsets, reference_offsets=src_offsets,
+    distances, indices = knn_with_rule(
+        dst_xyz, src_xyz, k, rule=rule, query_offsets=dst_offsets, reference_offsets=src_offsets,
         backend=backend, names=("dst_xyz", "src_xyz", "dst_offsets", "src_offsets"))  # [M,k]
     return weighted_gather(src_feats, indices.clamp(min=0), idw_weights(distances, indices),
                            impl=impl)

@@ -30,7 +30,8 @@ from torch import nn
 from torch.nn import functional as F
 
 from odinseg.errors import InputError
-from odinseg.geometry import knn, scatter_mean, voxelize
+from odinseg.geometry import scatter_mean, voxelize
+from odinseg.geometry.knnquery import KNN_RULES, knn_with_rule
 from odinseg.model.mask_decoder import FFNLayer
 
 # The grid (metres) the internal frame is snapped to; every voxel size divides it.
@@ -107,7 +108,9 @@ class VoxelLevel:
     Pixels are the rows of the flattened maps [V*h*w] (view-major, then row, column).
     ``pixel_xyz [V*h*w,3]`` internal-frame points (finite; meaningless where invalid),
     ``pixel_valid [V*h*w]``, ``pixel_to_voxel [V*h*w]`` (-1 where invalid), ``pixel_offsets``
-    and ``voxel_offsets`` [B+1], ``voxel_xyz [N,3]`` mean point per voxel.
+    and ``voxel_offsets`` [B+1], ``voxel_xyz [N,3]`` mean point per voxel. ``knn_rule``:
+    how neighbours among these voxels, and interpolation from them, are found ("exact" or
+    "knnquery", :meth:`neighbors`).
     """
 
     stride: int
@@ -119,7 +122,7 @@ class VoxelLevel:
     pixel_offsets: torch.Tensor
     voxel_xyz: torch.Tensor
     voxel_offsets: torch.Tensor
-    short_lists: str = "mask"
+    knn_rule: str = "exact"
     _neighbors: dict[int, torch.Tensor] = field(default_factory=dict, repr=False)
 
     @property
@@ -127,17 +130,14 @@ class VoxelLevel:
         return int(self.voxel_xyz.shape[0])
 
     def neighbors(self, k: int) -> torch.Tensor:
-        """k nearest voxels of each voxel within its scene (itself first): [N,k], -1 = none
-        ("mask"), or the scene's first voxel in those slots ("first", the official kNN)."""
+        """k nearest voxels of each voxel within its scene (itself among them): [N,k].
+        ``knn_rule`` "exact" (ours): ties by index, -1 in the slots of a scene with fewer
+        than k voxels; "knnquery" (the official kernel, ``odinseg.geometry.knnquery``): the
+        heap's choice among tied voxels, and the scene's first voxel in those slots."""
         if k not in self._neighbors:
-            found = knn(self.voxel_xyz, self.voxel_xyz, k, query_offsets=self.voxel_offsets,
-                        reference_offsets=self.voxel_offsets)[1]
-            if self.short_lists == "first":
-                # pointops2 knnquery_cuda_kernel.cu: every slot starts as (1e10, start), the
-                # scene's first point; slots no point displaces keep it after the heap sort
-                first = self.voxel_offsets[:-1].repeat_interleave(self.voxel_offsets.diff())
-                found = torch.where(found >= 0, found, first[:, None].to(found.dtype))
-            self._neighbors[k] = found
+            self._neighbors[k] = knn_with_rule(self.voxel_xyz, self.voxel_xyz, k, rule=self.knn_rule,
+                                               query_offsets=self.voxel_offsets,
+                                               reference_offsets=self.voxel_offsets)[1]
         return self._neighbors[k]
 
     def pool(self, pixel_feats: torch.Tensor) -> torch.Tensor:
@@ -167,16 +167,16 @@ def build_voxel_level(
     stride: int,
     voxel_size: float,
     dtype: torch.dtype,
-    short_lists: str = "mask",
+    knn_rule: str = "exact",
 ) -> VoxelLevel:
     """Voxelize each scene's valid points of one stride.
 
     xyz: [V,h,w,3] internal-frame points (float64 preferred), valid: [V,h,w], view_offsets
-    [B+1]. Voxels never merge across scenes; they are numbered scene by scene. short_lists:
-    "mask" or "first" (see :class:`VoxelLevel`).
+    [B+1]. Voxels never merge across scenes; they are numbered scene by scene. knn_rule:
+    "exact" or "knnquery", how neighbours are found (see :meth:`VoxelLevel.neighbors`).
     """
-    if short_lists not in ("mask", "first"):
-        raise InputError(f"short_lists: expected 'mask' or 'first', got {short_lists!r}")
+    if knn_rule not in KNN_RULES:
+        raise InputError(f"knn_rule: expected one of {KNN_RULES}, got {knn_rule!r}")
     views, h, w, _ = xyz.shape
     rows = xyz.reshape(-1, 3)
     valid_rows = valid.reshape(-1)
@@ -195,7 +195,7 @@ def build_voxel_level(
     return VoxelLevel(stride=stride, voxel_size=voxel_size, shape=(views, h, w),
                       pixel_xyz=safe_rows.to(dtype), pixel_valid=valid_rows, pixel_to_voxel=index,
                       pixel_offsets=pixel_offsets, voxel_xyz=voxel_xyz, voxel_offsets=voxel_offsets,
-                      short_lists=short_lists)
+                      knn_rule=knn_rule)
 
 
 # ---------------------------------------------------------------------------- attention

@@ -26,8 +26,9 @@ from torch import nn
 from torch.nn import functional as F
 
 from odinseg.errors import InputError
-from odinseg.geometry import knn, scatter_mean
+from odinseg.geometry import scatter_mean
 from odinseg.geometry.interpolate import IDW_EPS
+from odinseg.geometry.knnquery import knn_with_rule
 from odinseg.model.position import XYZPositionEncoding, sine_position_2d
 
 
@@ -235,12 +236,15 @@ class DecoderLevel3D:
 class MaskTargets3D:
     """What 3D masks are predicted on, per scene b: ``token_feats[b] [T_b,C]`` (segments or
     target voxels), ``voxel_to_token[b] [Tv_b]`` (each target voxel's token), the target
-    voxel centres ``voxel_xyz [sum Tv_b,3]`` with ``voxel_offsets [B+1]``."""
+    voxel centres ``voxel_xyz [sum Tv_b,3]`` with ``voxel_offsets [B+1]``; ``knn_rule``: how
+    the attention masks find their target voxels ("exact" or the official "knnquery",
+    ``odinseg.geometry.knnquery``)."""
 
     token_feats: list[torch.Tensor]
     voxel_to_token: list[torch.Tensor]
     voxel_xyz: torch.Tensor
     voxel_offsets: torch.Tensor
+    knn_rule: str = "exact"
 
 
 # ---------------------------------------------------------------------------- decoder
@@ -435,8 +439,9 @@ class MaskDecoder(nn.Module):
         interpolation = []
         with torch.no_grad():
             for lv in levels:
-                distances, indices = knn(lv.xyz, targets.voxel_xyz, k, query_offsets=lv.offsets,
-                                         reference_offsets=targets.voxel_offsets)
+                distances, indices = knn_with_rule(lv.xyz, targets.voxel_xyz, k, rule=targets.knn_rule,
+                                                   query_offsets=lv.offsets,
+                                                   reference_offsets=targets.voxel_offsets)
                 local = torch.where(indices >= 0, indices - targets.voxel_offsets[:-1].repeat_interleave(
                     lv.offsets.diff())[:, None], 0)  # scene-local target voxel, [N,k]
                 interpolation.append((local, idw_weights(distances, indices)))

@@ -342,17 +342,17 @@ class ODIN(nn.Module):
             per_view = origins.repeat_interleave(batch.view_offsets.diff(), dim=0)  # [V,3]
             xyz = xyz - per_view[:, None, None, :]
         levels = {}
-        short_lists = "first" if official else "mask"  # the official knnquery fills short lists
+        knn_rule = "knnquery" if official else "exact"  # the official kernel's ties and short lists
         for stride in (4, 8, 16, 32):
             step = stride // 4  # the stride-s sample of a cell is the stride-4 sample at (step*i, step*j)
             levels[stride] = build_voxel_level(
                 xyz[:, ::step, ::step], valid[:, ::step, ::step], batch.view_offsets, stride=stride,
-                voxel_size=self.config.fusion.voxel_size(stride), dtype=self.dtype, short_lists=short_lists)
+                voxel_size=self.config.fusion.voxel_size(stride), dtype=self.dtype, knn_rule=knn_rule)
         sensor_targets = None
         if official and batch.points is None:
             sensor_targets = build_voxel_level(xyz, readings, batch.view_offsets, stride=4,
                                                voxel_size=self.config.fusion.voxel_size(4), dtype=self.dtype,
-                                               short_lists=short_lists)
+                                               knn_rule=knn_rule)
         return levels, origins, sensor_targets
 
     def _features_3d(self, batch: SceneBatch) -> ODINFeatures:
@@ -390,7 +390,7 @@ class ODIN(nn.Module):
         ])  # [sum Tv_b, mask_dim]
         mask_targets = MaskTargets3D(token_feats=pool_tokens(targets, voxel_feats),
                                      voxel_to_token=targets.voxel_to_token, voxel_xyz=targets.voxel_xyz,
-                                     voxel_offsets=targets.voxel_offsets)
+                                     voxel_offsets=targets.voxel_offsets, knn_rule=stride4.knn_rule)
         decoder_levels = []
         for maps, stride in zip(multi_scale, DECODER_STRIDES):
             level = levels[stride]

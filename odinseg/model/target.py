@@ -111,13 +111,15 @@ def transfer_to_targets(
     k: int,
 ) -> torch.Tensor:
     """Features of every target voxel [sum Tv_b,C] from a voxel cloud ``source`` with
-    per-voxel ``source_feats [N,C]`` by IDW kNN; identity when the targets are ``source``."""
+    per-voxel ``source_feats [N,C]`` by IDW kNN under the source's ``knn_rule``; identity
+    when the targets are ``source``."""
     if targets.from_sensor and source.voxel_xyz is targets.voxel_xyz:
         return source_feats
     if source.num_voxels == 0:  # no reading at this stride in the whole batch: nothing to read
         return source_feats.new_zeros(targets.voxel_xyz.shape[0], source_feats.shape[1])
     return interpolate_idw(source.voxel_xyz, source_feats, targets.voxel_xyz, k,
-                           src_offsets=source.voxel_offsets, dst_offsets=targets.voxel_offsets)
+                           src_offsets=source.voxel_offsets, dst_offsets=targets.voxel_offsets,
+                           rule=source.knn_rule)
 
 
 def pool_tokens(targets: TargetTokens, voxel_feats: torch.Tensor) -> list[torch.Tensor]:
