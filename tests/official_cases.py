@@ -19,6 +19,8 @@ mapper pads its 240x320 test frames):
 In both planes the principal point (158, 118) and the pose keep every ``xyz / voxel_size``
 at least 1/1024 from a rounding boundary, so voxel keys cannot depend on the precision.
 Feature maps are seeded normal draws rounded to float16 values (exact in float32 and float64).
+The interpolation cases read 8 channels of the stride-16 and stride-32 maps, and five target
+voxels with their mask logits (``near_target_voxels``, ``target_logits``).
 Depth and colour are computed in float64 before rounding to whole millimetres / uint8, so
 another CPU's float32 rounding cannot move a value across a rounding boundary.
 """
@@ -82,6 +84,30 @@ def feature_maps(stride: int, seed: int) -> torch.Tensor:
     gen = torch.Generator().manual_seed(seed)
     shape = (3, DIM, PADDED[0] // stride, PADDED[1] // stride)
     return torch.randn(shape, generator=gen).half().float()
+
+
+INTERP_CHANNELS = 8  # channels of the interpolated maps (the interpolation is per channel)
+
+
+def interpolation_rows(targets: list[int]) -> torch.Tensor:
+    """Stored target voxels of the interpolation cases (batch rows, scenes ``targets`` voxels
+    each): every 16th of the first two scenes and all of the near plane's."""
+    near = sum(targets[:2])
+    return torch.cat([torch.arange(0, near, 16), torch.arange(near, near + targets[2])])
+
+
+def near_target_voxels() -> torch.Tensor:
+    """[5,3] float32 world xyz: five target voxels on and near the near plane (z = 0.625 m),
+    dyadic so that every precision holds them exactly (fewer than k = 8), in the order
+    voxelization gives 2 cm voxels (ascending x here), so the first is the official fill."""
+    return torch.tensor([[0.1875, -0.15625, 0.625], [0.21875, -0.078125, 0.59375], [0.25, -0.125, 0.625],
+                         [0.28125, -0.171875, 0.65625], [0.3125, -0.09375, 0.625]])
+
+
+def target_logits(queries: int = 6) -> torch.Tensor:
+    """[5,queries] float32 of float16 values: a mask logit per target voxel and query."""
+    gen = torch.Generator().manual_seed(140)
+    return torch.randn(5, queries, generator=gen).half().float()
 
 
 # the default ScanNet camera at 480x640 (the official get_scannet_intrinsic's matrix)
