@@ -31,6 +31,7 @@ only matters where two keys are within an ulp of each other.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from odinseg.errors import InputError
@@ -45,9 +46,11 @@ SENTINEL_KEY = 1e10
 KNN_RULES = ("exact", "knnquery")
 # Relative bound on the gap between a float32 (float64) kernel key and the exact key.
 _KEY_MARGIN = {torch.float32: 1e-6, torch.float64: 1e-12}
-# Points per block of the entry bound, and the cap on the keys of one pass (rows x points).
-_BLOCK = 64
-_PASS_KEYS = 1 << 22
+# Points per block of the entry bound (at least; at most _BLOCKS blocks a scene), and the cap
+# on the keys of one pass (rows x points).
+_BLOCK = 16
+_BLOCKS = 512
+_PASS_KEYS = 1 << 23
 
 
 def official_keys(query: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -58,54 +61,76 @@ def official_keys(query: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
 
 
-def _reheap(key: list[float], index: list[int], size: int) -> None:
-    """The kernel's sift-down of the root over heap slots [0, size)."""
-    root, child = 0, 1
-    while child < size:
-        if child + 1 < size and key[child + 1] > key[child]:
-            child += 1
-        if key[root] > key[child]:
-            return
-        key[root], key[child] = key[child], key[root]
-        index[root], index[child] = index[child], index[root]
-        root, child = child, 2 * child + 1
+def _sift_down(key: np.ndarray, index: np.ndarray, rows: np.ndarray, size: int) -> None:
+    """The kernel's sift-down of the root over heap slots [0, size), in place, for the heaps
+    ``rows`` of key / index [T,k]. A child is taken when its key is not smaller than the
+    parent's (the kernel returns only on a strictly larger parent). numpy: these are many
+    small steps, where torch's per-operation overhead dominates."""
+    position = np.zeros(len(rows), dtype=np.int64)
+    while len(rows):
+        child = 2 * position + 1
+        inside = child < size
+        rows, position, child = rows[inside], position[inside], child[inside]
+        right = np.minimum(child + 1, size - 1)
+        child_key, right_key = key[rows, child], key[rows, right]
+        take_right = (right > child) & (right_key > child_key)
+        child = np.where(take_right, right, child)
+        child_key = np.where(take_right, right_key, child_key)
+        parent_key = key[rows, position]
+        swap = ~(parent_key > child_key)
+        rows, position, child = rows[swap], position[swap], child[swap]
+        key[rows, position], key[rows, child] = child_key[swap], parent_key[swap]
+        index[rows, position], index[rows, child] = index[rows, child], index[rows, position]
+        position = child
 
 
 def _heap_lists(queries: torch.Tensor, points: torch.Tensor, start: int, k: int
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The kernel's heap for a few queries [T,3] against one scene's points [N,3] (global rows
-    start..start+N-1), in the key dtype. Returns (keys [T,k], indices [T,k]) in heap-sort order."""
-    keys_out = torch.empty(len(queries), k, dtype=points.dtype)
-    index_out = torch.empty(len(queries), k, dtype=torch.int64)
+    """The kernel's heap for queries [T,3] against one scene's points [N,3] (global rows
+    start..start+N-1), in the key dtype, all queries advancing together over the points that
+    can enter their heaps. Returns (keys [T,k], indices [T,k]) in heap-sort order."""
+    keys_out, index_out = [], []
     num = points.shape[0]
+    block_size = max(_BLOCK, -(-num // _BLOCKS))
     rows_per_pass = max(1, _PASS_KEYS // max(num, 1))
     for first in range(0, len(queries), rows_per_pass):
-        block_queries = queries[first:first + rows_per_pass]
-        keys = official_keys(block_queries[:, None], points[None])  # [T,N]
+        keys = official_keys(queries[first:first + rows_per_pass, None], points[None])  # [T,N]
+        count = keys.shape[0]
         # bound[t, i] >= the heap's root when point i arrives (the k-th smallest key of the
         # points of earlier blocks, sentinels included): only points below it can enter
-        running = keys.new_full((len(block_queries), k), SENTINEL_KEY)
+        running = keys.new_full((count, k), SENTINEL_KEY)
         bounds = []
-        for block in range(0, num, _BLOCK):
+        for block in range(0, num, block_size):
             bounds.append(running.max(1).values)
-            merged = torch.cat([running, keys[:, block:block + _BLOCK]], 1)
+            merged = torch.cat([running, keys[:, block:block + block_size]], 1)
             running = merged.topk(k, dim=1, largest=False).values
-        bound = torch.stack(bounds, 1).repeat_interleave(_BLOCK, 1)[:, :num]
-        entering = keys < bound
-        for t in range(len(block_queries)):
-            rows = entering[t].nonzero().flatten()
-            heap_key, heap_index = [SENTINEL_KEY] * k, [start] * k
-            for value, row in zip(keys[t, rows].tolist(), rows.tolist()):
-                if value < heap_key[0]:
-                    heap_key[0], heap_index[0] = value, start + row
-                    _reheap(heap_key, heap_index, k)
-            for last in range(k - 1, 0, -1):  # heap sort: ascending keys
-                heap_key[0], heap_key[last] = heap_key[last], heap_key[0]
-                heap_index[0], heap_index[last] = heap_index[last], heap_index[0]
-                _reheap(heap_key, heap_index, last)
-            keys_out[first + t] = torch.tensor(heap_key, dtype=points.dtype)
-            index_out[first + t] = torch.tensor(heap_index)
-    return keys_out, index_out
+        entering = keys < torch.stack(bounds, 1).repeat_interleave(block_size, 1)[:, :num]
+        # each row's candidates in scan order, [T,C], padded with keys that never enter
+        slot = entering.cumsum(1) - 1
+        width = int(slot[:, -1].max()) + 1
+        slot = torch.where(entering, slot, width)  # the rest go to a spare column
+        candidates = torch.zeros(count, width + 1, dtype=torch.int64).scatter_(
+            1, slot, torch.arange(num).expand(count, num))[:, :width]
+        candidate_keys = keys.new_full((count, width + 1), float("inf")).scatter_(
+            1, slot, torch.where(entering, keys, float("inf")))[:, :width]
+        candidates, candidate_keys = candidates.numpy(), candidate_keys.numpy()
+        heap_key = np.full((count, k), SENTINEL_KEY, dtype=candidate_keys.dtype)
+        heap_index = np.full((count, k), start, dtype=np.int64)
+        for step in range(width):
+            value = candidate_keys[:, step]
+            nearer = np.flatnonzero(value < heap_key[:, 0])
+            heap_key[nearer, 0] = value[nearer]
+            heap_index[nearer, 0] = candidates[nearer, step] + start
+            _sift_down(heap_key, heap_index, nearer, k)
+        everyone = np.arange(count)
+        for last in range(k - 1, 0, -1):  # heap sort: ascending keys
+            heap_key[:, [0, last]] = heap_key[:, [last, 0]]
+            heap_index[:, [0, last]] = heap_index[:, [last, 0]]
+            _sift_down(heap_key, heap_index, everyone, last)
+        heap_key, heap_index = torch.from_numpy(heap_key), torch.from_numpy(heap_index)
+        keys_out.append(heap_key)
+        index_out.append(heap_index)
+    return torch.cat(keys_out), torch.cat(index_out)
 
 
 def knnquery(
