@@ -149,8 +149,8 @@ def knnquery(
     ``(distances [M,k], indices [M,k] int64)``: the kernel's neighbour set (module docstring:
     short lists filled with the scene's first reference row at distance 1e5, ties as the
     heap leaves them), distances = sqrt of the kernel's key in the key dtype (float32, or
-    float64 for float64 inputs), cast to the promoted input dtype. Rows are ascending by key
-    (heap order among equal keys where the heap decided). A query whose scene has no
+    float64 for float64 inputs), cast to the promoted input dtype. Rows are nearest first
+    (keys equal or an ulp apart in either order). A query whose scene has no
     reference point gets index -1 and distance inf (the kernel would read outside its scene).
     ``backend``: the exact ``knn`` backend that proposes the candidates; ``names``: the inputs'
     names in error messages.
