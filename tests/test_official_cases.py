@@ -7,18 +7,20 @@ again in float64. Our model in official token mode, with the official weights co
 it, must give:
 
 - every stride's unprojected xyz and voxel partition of the three scenes;
-- the official kNN lists: the same neighbours wherever the k-th distance does not tie with
-  the (k+1)-th, the official fill on the short levels (the scene's own first voxel, in a
-  batch: not the batch's), and where it ties the same distances (the official heap then
-  keeps other tied voxels than our lowest indices; docs/geometry.md);
+- the official kNN lists in every row (odinseg.geometry.knnquery): the heap's choice where
+  the k-th distance ties with the (k+1)-th (on the lattice the lowest-index rule differs),
+  the fill on the short levels (the scene's own first voxel, in a batch: not the batch's);
 - the pixel decoder's stride-8 CrossViewPAnet on the batch at stride 8 (1190 + 1201 + 21
-  voxels) and at stride 32 (80 + 80 + 4 voxels), at every stored voxel whose neighbour set is
-  the official one, to the bounds of tests/test_official_parity.py (float32 3e-5 abs,
-  float64 1e-9 relative).
+  voxels) and at stride 32 (80 + 80 + 4 voxels) at every stored voxel, and the official kNN
+  interpolation where a scene has fewer source voxels than k: the ghost-point interpolation
+  from strides 16 and 32 onto the stride-4 voxels (transfer_to_targets) and the mask
+  decoder's attention-mask weights from five target voxels; all to the bounds of
+  tests/test_official_parity.py (float32 3e-5 abs, float64 1e-9 relative).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -125,6 +127,10 @@ def test_cross_view_layer_matches_everywhere(case, stride):
         0, level.pixel_to_voxel, torch.arange(len(pixels)), "amin")
     rows = tensors[f"s{stride}.rows"].long()
     assert_matches(pixels[first[rows]], tensors[f"s{stride}.output"], f"stride {stride}")
+    lowest = dataclasses.replace(level, knn_rule="exact", _neighbors={})  # our rule, same voxels
+    with torch.no_grad():
+        out = model.decoder_fusion[2](maps, lowest).permute(0, 2, 3, 1).reshape(-1, out.shape[1])
+    assert (out[first[rows]] - tensors[f"s{stride}.output"]).abs().max() > 1  # measured 3.4 / 2.3
 
 
 @pytest.mark.parametrize("stride", [16, 32])
