@@ -174,16 +174,20 @@ def check_conversion(report, *, name: str, preset: str, fmt: str, allowed: tuple
 
 
 def convert_checkpoint(source: Mapping, *, fmt: str, preset: str, classes: str | None = None,
-                       allow_missing: bool = False, name: str = "weights"):
+                       allow_missing: bool = False, name: str = "weights", text_encoder: str | None = None):
     """What ``convert-weights --format odin|mask2former`` does before writing the folder.
 
     source: the official state dict (``odinseg.model.convert.load_weights_file``); fmt:
     "odin" or "mask2former"; preset: a registered preset name; classes: one of
     CONVERT_CLASS_LISTS (None = the preset's default); name: the source as error messages
-    name it. Returns ``(model, config, class_list, report)``: our ODIN in eval mode with the
-    converted weights loaded (weights the source lacks keep their seed-0 init, only with
-    ``allow_missing``). A model converted from official ODIN weights gets ``token_mode:
-    official``. Raises InputError when the source does not fit the preset.
+    name it; text_encoder: for an open-vocabulary ODIN checkpoint (the joint ScanNet + COCO
+    model), the local roberta-base folder (never downloaded; its weights must equal the
+    checkpoint's frozen copy). Returns ``(model, config, class_list, report)``: our ODIN in
+    eval mode with the converted weights loaded (weights the source lacks keep their seed-0
+    init, only with ``allow_missing``). A model converted from official ODIN weights gets
+    ``token_mode: official``; an open-vocabulary one the text head with ``prompt_mode:
+    official``, ODIN's prompt of ``classes`` (scannet20 or coco) as its default label set and
+    the class list in that prompt's order. Raises InputError when the source does not fit.
     """
     import torch
 
@@ -212,11 +216,27 @@ def convert_checkpoint(source: Mapping, *, fmt: str, preset: str, classes: str |
         raise InputError(f"{name}: {found} checkpoint, not --format {fmt}: pass --format {layout}")
     class_list = CLASS_LISTS[classes]()
     config = build_preset(preset, num_classes=len(class_list.ids))
+    open_vocab = fmt == "odin" and convert.is_open_vocab_checkpoint(source)
+    if open_vocab != (text_encoder is not None):
+        raise InputError(f"{name}: an open-vocabulary ODIN checkpoint (lang_encoder.* keys): pass --text-encoder "
+                         "FOLDER, a local roberta-base folder" if open_vocab else
+                         f"--text-encoder: {name} has no open-vocabulary text head; leave the option out")
     if fmt == "odin":
         config.token_mode = "official"
+    if open_vocab:
+        from odinseg.model.open_vocab import open_vocab_config
+
+        class_list, prompt = convert.odin_prompt(class_list)
+        config = open_vocab_config(config, encoder_path=str(Path(text_encoder).expanduser().resolve()),
+                                   class_names=prompt,
+                                   max_tokens=convert.open_vocab_max_tokens(source), prompt_mode="official")
     torch.manual_seed(0)
     model = ODIN(config)
-    if fmt == "odin":
+    if open_vocab:
+        state, report = convert.convert_odin(source, model)
+        convert.check_text_encoder(source, model.mask_decoder.class_head.text_encoder.encoder, name=name,
+                                   folder=str(text_encoder))
+    elif fmt == "odin":
         rows = convert.odin_class_rows(class_list.ids, classes)
         state, report = convert.convert_odin(source, model, class_rows=rows)
     else:

@@ -8,7 +8,9 @@ A model converted from official ODIN weights gets ``token_mode: official`` in it
 (the official token, inpainting, padding and frame semantics; docs/model.md#token-modes-ours-and-the-official-semantics), so it
 reproduces the official outputs; Mask2Former (2D) starting points keep our default. A
 Mask2Former COCO checkpoint into ``--preset mask2former_r50`` or ``mask2former_swin_b`` (2D
-only, COCO classes) is the official model itself. :func:`odinseg.checkpoint.convert_checkpoint` is the conversion
+only, COCO classes) is the official model itself. An open-vocabulary ODIN checkpoint (the joint
+ScanNet + COCO model) needs ``--text-encoder FOLDER``, a local roberta-base folder; it becomes
+the text class head with ODIN's prompt of ``--classes`` (scannet20 or coco). :func:`odinseg.checkpoint.convert_checkpoint` is the conversion
 without the files.
 """
 
@@ -37,6 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="class list of the written model (default: coco for the mask2former presets, else "
                              "scannet20); for --format odin also ODIN's class order (matterport3d: the "
                              "160-class head, s3dis: 13, ai2thor: 117)")
+    parser.add_argument("--text-encoder", default=None, metavar="FOLDER",
+                        help="for an open-vocabulary ODIN checkpoint (the joint ScanNet + COCO model): a local "
+                             "roberta-base folder (transformers layout: config, tokenizer, weights; never "
+                             "downloaded), checked against the checkpoint's frozen copy")
     parser.add_argument("--allow-missing", action="store_true",
                         help="keep the initial values (seed 0) of our weights the source lacks, e.g. the "
                              "3D layers when starting from a Mask2Former checkpoint")
@@ -74,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         model, config, class_list, report = convert_checkpoint(
             source, fmt=args.format, preset=args.preset, classes=args.classes,
-            allow_missing=args.allow_missing, name=args.source)
+            allow_missing=args.allow_missing, name=args.source, text_encoder=args.text_encoder)
         _print_report(report)
         save_model(model, config, class_list, args.output)
     print(f"wrote {args.output}")

@@ -8,8 +8,11 @@ queries cross-attend to those tokens in every decoder layer (the decoder's text 
     logit[q, c] = mean over the tokens t of class c of cos(Linear(query_q), token_t) / 0.07,
 
 the last class ``__background__`` giving the no-object column, so post-processing and losses
-are those of the closed head. The label set is an input: the same weights score any list of
-names (``encode_classes(model, names)`` -> ``model(batch, text=...)``).
+are those of the closed head; a class with no token (only in official prompt mode, truncated
+away) scores ``ABSENT_CLASS_LOGIT`` (ODIN's -100). The label set is an input: the same weights
+score any list of names (``encode_classes(model, names)`` -> ``model(batch, text=...)``).
+This is ODIN's ``open_vocab_class_pred`` (no bias, no learned scale); an official
+open-vocabulary checkpoint converts into it (``odinseg.model.convert.rename_odin_predictor``).
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ if TYPE_CHECKING:  # odin.py imports this module
     from odinseg.model.odin import ODINConfig
 
 CLASS_HEADS = ("linear", "text")
+# logit of a class without tokens (ODIN's convert_grounding_to_od_logits_batched fill value)
+ABSENT_CLASS_LOGIT = -100.0
 
 
 @dataclass
@@ -47,16 +52,19 @@ class ClassHeadConfig:
 
 def text_class_logits(queries: torch.Tensor, tokens: torch.Tensor, token_class: torch.Tensor,
                       num_classes: int, temperature: float) -> torch.Tensor:
-    """Mean per class of the token cosine similarities, over the temperature.
+    """Mean per class of the token cosine similarities, over the temperature;
+    ``ABSENT_CLASS_LOGIT`` for a class without tokens.
 
     queries: [B,Q,d] (already projected); tokens: [B or 1,S,d]; token_class: [B or 1,S] int64
     (-1 = no class); num_classes: C+1. Returns [B,Q,C+1].
     """
     cos = F.normalize(queries, dim=-1) @ F.normalize(tokens, dim=-1).transpose(1, 2)  # [B,Q,S]
     member = (token_class[..., None] == torch.arange(num_classes, device=token_class.device))  # [B,S,C+1]
+    present = member.any(1)[:, None, :]  # [B or 1,1,C+1]
     member = member.to(cos.dtype)
     mean = member / member.sum(1, keepdim=True).clamp(min=1)  # averaging weights per class
-    return cos @ mean / temperature
+    logits = cos @ mean / temperature
+    return torch.where(present, logits, torch.full_like(logits, ABSENT_CLASS_LOGIT))
 
 
 class TextClassHead(ClassHead):
@@ -72,8 +80,8 @@ class TextClassHead(ClassHead):
         if config.class_names and len(config.class_names) != num_classes:
             raise InputError(f"class_head.class_names: expected num_classes={num_classes} names, "
                              f"got {len(config.class_names)}")
-        if config.class_names:
-            build_prompt(config.class_names)  # bad names fail here, not at the first forward
+        if config.class_names:  # bad names fail here, not at the first forward
+            build_prompt(config.class_names, mode=config.text_encoder.prompt_mode)
         self.class_names = tuple(config.class_names)
         self.text_encoder = TextEncoder(config.text_encoder, dim=dim)
         self.class_embed = nn.Linear(dim, dim)  # ODIN's name: Linear(d, d) on the normed queries
@@ -120,16 +128,17 @@ def encode_classes(model: nn.Module, class_names: Sequence[str]) -> TextTokens:
 
 
 def open_vocab_config(config: ODINConfig, *, encoder_path: str = "", max_tokens: int = 256,
-                      class_names: Sequence[str] = ()) -> ODINConfig:
+                      class_names: Sequence[str] = (), prompt_mode: str = "ours") -> ODINConfig:
     """A copy of an ODINConfig with the text class head and the decoder's text cross-attention
-    (``class_names``: the default label set, ``config.num_classes`` names)."""
+    (``class_names``: the default label set, ``config.num_classes`` names; ``prompt_mode``:
+    "ours" or "official", odinseg.model.text)."""
+    encoder = TextEncoderConfig(path=encoder_path, max_tokens=max_tokens, prompt_mode=prompt_mode)
     return replace(config, decoder=replace(config.decoder, text_cross_attention=True),
-                   class_head=ClassHeadConfig(kind="text", class_names=tuple(class_names),
-                                              text_encoder=TextEncoderConfig(path=encoder_path,
-                                                                             max_tokens=max_tokens)))
+                   class_head=ClassHeadConfig(kind="text", class_names=tuple(class_names), text_encoder=encoder))
 
 
 __all__ = [
+    "ABSENT_CLASS_LOGIT",
     "CLASS_HEADS",
     "ClassHeadConfig",
     "TextClassHead",

@@ -1,0 +1,202 @@
+"""Parity of the open-vocabulary head with ODIN's (MODEL.OPEN_VOCAB, the joint ScanNet + COCO
+checkpoint's head) on fixtures its code produced (tests/fixtures/README.md, "Open-vocabulary
+fixtures"): the official decoder with its LanguageEncoder (a tiny RoBERTa from
+tests/fixtures/tiny_roberta), text projector, token positions, text cross-attention and
+``open_vocab_class_pred``, seeded weights, fed ODIN's prompt and ``positive_map_od`` for
+ScanNet-20 (ODIN's names verbatim, fits) and COCO (truncated at 128 tokens: most classes
+score -100), in 3D (the piece-wise fixture's scene) and in 2D. The weights go through
+``convert_odin`` into our decoder with ``prompt_mode="official"``; class and mask logits of
+all 4 outputs must match, float32 (<= 3e-5 abs) and float64 (<= 1e-9 of the largest value).
+Skipped without transformers."""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("transformers")
+
+from odinseg.errors import InputError  # noqa: E402
+from odinseg.geometry import segment_mean  # noqa: E402
+from odinseg.model import convert  # noqa: E402
+from odinseg.model.batch import SceneBatch  # noqa: E402
+from odinseg.model.mask_decoder import DecoderLevel3D, MaskTargets3D  # noqa: E402
+from odinseg.model.odin import ODIN  # noqa: E402
+from odinseg.model.open_vocab import encode_classes, open_vocab_config  # noqa: E402
+from odinseg.model.presets import odin_tiny  # noqa: E402
+from odinseg.model.text import build_prompt, official_clean_name  # noqa: E402
+from tests.test_official_parity import FIXTURE as SCENE_FIXTURE  # noqa: E402
+from tests.test_official_parity import LEVELS, _load, assert_matches  # noqa: E402
+
+FIXTURES = Path(__file__).parent / "fixtures"
+FIXTURE = FIXTURES / "odin_official_open_vocab.safetensors"
+FIXTURE_FLOAT64 = FIXTURES / "odin_official_open_vocab_float64.safetensors"
+TINY_ROBERTA = FIXTURES / "tiny_roberta"
+TEXT_ENCODER_PREFIX = "sem_seg_head.predictor.lang_encoder.text_encoder."
+
+
+@pytest.fixture(scope="module", params=["float32", "float64"])
+def official(request):
+    tensors, meta = _load(FIXTURE)
+    if request.param == "float64":
+        outputs, meta64 = _load(FIXTURE_FLOAT64)
+        assert meta64["dtype"] == "torch.float64" and meta64["official_commit"] == meta["official_commit"]
+        tensors = {**{k: v.double() if v.is_floating_point() else v for k, v in tensors.items()}, **outputs}
+        meta = meta64
+    return tensors, meta
+
+
+def official_source(tensors) -> dict[str, torch.Tensor]:
+    return {k[len("official."):]: v for k, v in tensors.items() if k.startswith("official.")}
+
+
+def converted_decoder_model(tensors, meta, dtype: torch.dtype) -> ODIN:
+    """odin_tiny(dim=32) with the official open-vocabulary decoder's sizes, the text head in
+    official prompt mode on the tiny RoBERTa, and the fixture's weights converted into it."""
+    config = odin_tiny(num_classes=20, dim=32)
+    config.token_mode = "official"
+    config.decoder = dataclasses.replace(config.decoder, num_queries=6, layers=3, ffn_dim=64)
+    config = open_vocab_config(config, encoder_path=str(TINY_ROBERTA), max_tokens=int(meta["max_seq_len"]),
+                               prompt_mode="official")
+    torch.manual_seed(0)
+    model = ODIN(config).eval()
+    source = official_source(tensors)
+    state, report = convert.convert_odin(source, model)
+    assert not report.unexpected and not report.mismatched, report.summary()
+    assert set(report.dropped) == {k for k in source if k.startswith(TEXT_ENCODER_PREFIX)}
+    assert len(state) + len(report.dropped) == len(source)  # every other official key landed
+    assert not [k for k in report.missing if k.startswith("mask_decoder.")]  # the whole decoder is official
+    encoder = model.mask_decoder.class_head.text_encoder.encoder
+    assert convert.check_text_encoder(source, encoder, folder=str(TINY_ROBERTA)) == len(report.dropped)
+    model.load_state_dict({**model.state_dict(), **state})
+    return model.to(dtype)
+
+
+@pytest.fixture(scope="module")
+def ours(official):
+    tensors, meta = official
+    dtype = tensors["scannet20.3d.class_logits"].dtype
+    model = converted_decoder_model(tensors, meta, dtype)
+    scene, scene_meta = _load(SCENE_FIXTURE)  # the scene make_fixtures.scene() draws, as the harness uses
+    depth = (scene["scene.depth_mm"] / 1000).to(dtype)
+    views, height, width = depth.shape
+    batch = SceneBatch(rgb=torch.zeros(views, 3, height, width, dtype=torch.uint8), depth=depth,
+                       intrinsics=scene["scene.intrinsics"].to(dtype), cam_to_world=scene["scene.cam_to_world"].to(dtype),
+                       view_offsets=torch.tensor([0, views]))
+    pad = ast.literal_eval(scene_meta["padding"])
+    levels, _, _ = model._levels(batch, (height + pad[0], width + pad[1]))
+    return model, levels
+
+
+def assert_class_logits(actual, expected, positive_map_od, what):
+    """Classes with tokens within the bounds; classes without (truncated away) exactly -100."""
+    present = torch.zeros(expected.shape[-1], dtype=torch.bool)
+    present[positive_map_od[positive_map_od >= 0]] = True
+    assert torch.equal(expected[..., ~present], torch.full_like(expected[..., ~present], -100.0)), what
+    assert torch.equal(actual[..., ~present], expected[..., ~present]), what
+    assert_matches(actual[..., present], expected[..., present], f"{what} class logits")
+
+
+def prompts(meta) -> dict[str, list[str]]:
+    return ast.literal_eval(meta["prompts"])
+
+
+def test_the_prompt_and_token_map_are_odins(official, ours):
+    tensors, meta = official
+    model, _ = ours
+    for name, names in prompts(meta).items():
+        text = encode_classes(model, names)
+        expected = tensors[f"{name}.positive_map_od"]
+        assert torch.equal(text.token_class[0], expected), name
+        assert torch.equal(text.padding[0], tensors[f"{name}.text_padding"]), name
+    assert text.prompt.names[-1] == " background "  # "__background__" cleaned ODIN's way
+    # ScanNet-20 fits (every class has tokens); the COCO prompt is truncated at 128 tokens
+    assert set(tensors["scannet20.positive_map_od"].tolist()) == set(range(-1, 21))
+    assert 0 < len(set(tensors["coco.positive_map_od"].tolist()) - {-1}) < 81
+
+
+def test_3d_class_and_mask_logits_match(official, ours):
+    tensors, meta = official
+    model, levels = ours
+    decoder_levels = []
+    for name, stride in LEVELS.items():
+        level = levels[stride]
+        maps = tensors[f"decoder.input_{name}"]
+        decoder_levels.append(DecoderLevel3D(
+            feats=level.pool(level.maps_to_rows(maps)), xyz=level.voxel_xyz, offsets=level.voxel_offsets,
+            pixel_xyz=level.pixel_xyz, pixel_to_voxel=level.pixel_to_voxel, pixel_offsets=level.pixel_offsets))
+    segments = tensors["decoder.target_segments"]
+    voxel_xyz = tensors["decoder.target_xyz"]
+    targets = MaskTargets3D(token_feats=[segment_mean(tensors["decoder.target_features"], segments)[0]],
+                            voxel_to_token=[segments], voxel_xyz=voxel_xyz, voxel_offsets=torch.tensor([0, len(voxel_xyz)]))
+    for name, names in prompts(meta).items():
+        with torch.no_grad():
+            class_logits, mask_logits = model.mask_decoder.forward_3d(decoder_levels, targets,
+                                                                      text=encode_classes(model, names))
+        expected = tensors[f"{name}.3d.class_logits"]
+        assert class_logits.shape == expected.shape == (4, 1, 6, len(names) + 1)
+        assert_class_logits(class_logits, expected, tensors[f"{name}.positive_map_od"], f"{name} 3D")
+        assert_matches(mask_logits[0], tensors[f"{name}.3d.mask_logits"][:, 0], f"{name} 3D mask logits")
+
+
+def test_2d_class_and_mask_logits_match(official, ours):
+    tensors, meta = official
+    model, _ = ours
+    maps = [tensors[f"decoder2d.input_{i}"] for i in range(3)]
+    for name, names in prompts(meta).items():
+        with torch.no_grad():
+            class_logits, mask_logits = model.mask_decoder.forward_2d(maps, tensors["decoder2d.mask_features"],
+                                                                      text=encode_classes(model, names))
+        assert_class_logits(class_logits, tensors[f"{name}.2d.class_logits"], tensors[f"{name}.positive_map_od"],
+                            f"{name} 2D")
+        assert_matches(mask_logits, tensors[f"{name}.2d.mask_logits"][:, :, :, 0], f"{name} 2D mask logits")
+
+
+def test_our_prompt_mode_does_not_reproduce_the_checkpoint():
+    """The official switch matters: our prompt (lowercased, stripped, "__background__" as
+    typed, chunked) on the same weights moves the ScanNet-20 class logits far off."""
+    tensors, meta = _load(FIXTURE)
+    model = converted_decoder_model(tensors, meta, torch.float32)
+    names = prompts(meta)["scannet20"]
+    official_text = encode_classes(model, names)
+    model.mask_decoder.class_head.text_encoder.config.prompt_mode = "ours"
+    ours_text = encode_classes(model, names)
+    assert ours_text.prompt.text != official_text.prompt.text
+    maps = [tensors[f"decoder2d.input_{i}"] for i in range(3)]
+    with torch.no_grad():
+        logits, _ = model.mask_decoder.forward_2d(maps, tensors["decoder2d.mask_features"], text=ours_text)
+    assert (logits - tensors["scannet20.2d.class_logits"]).abs().max() > 0.05
+
+
+def test_official_cleaning():
+    assert official_clean_name("__background__") == " background "
+    assert official_clean_name(" bathtub") == " bathtub"  # ODIN's NAME_MAP20 keeps the space
+    assert official_clean_name("Chair (office) x") == "Chair x"
+    assert official_clean_name("a   b") == "a  b"  # one pass: three spaces become two
+    prompt = build_prompt(["shower_curtain", "Chair"], mode="official")
+    assert prompt.text == "shower curtain. Chair.  background "
+    assert [prompt.text[a:b] for a, b in prompt.spans] == ["shower curtain", "Chair", " background "]
+    with pytest.raises(InputError, match="prompt_mode"):
+        build_prompt(["chair"], mode="glip")
+
+
+def test_a_different_text_encoder_is_refused(official):
+    tensors, meta = official
+    if tensors["scannet20.3d.class_logits"].dtype != torch.float32:
+        pytest.skip("one precision is enough")
+    model = converted_decoder_model(tensors, meta, torch.float32)
+    encoder = model.mask_decoder.class_head.text_encoder.encoder
+    source = official_source(tensors)
+    key = TEXT_ENCODER_PREFIX + "encoder.layer.0.attention.self.query.weight"
+    source[key] = source[key] + 1e-3
+    with pytest.raises(InputError, match="differs from .*max abs difference 0.001"):
+        convert.check_text_encoder(source, encoder, folder="f")
+    source[key] = source[key][:, :16]
+    with pytest.raises(InputError, match="is \\(32, 16\\)"):
+        convert.check_text_encoder(source, encoder, folder="f")
+    with pytest.raises(InputError, match="class_rows: an open-vocabulary checkpoint"):
+        convert.convert_odin(official_source(tensors), model, class_rows=list(range(20)))
