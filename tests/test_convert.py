@@ -10,6 +10,7 @@ tensor landing in the wrong place is caught.
 from __future__ import annotations
 
 import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -620,6 +621,64 @@ def official_odin_resnet18_state(model) -> dict[str, torch.Tensor]:
         queries=cfg.decoder.num_queries, classes=20, mask_dim=cfg.decoder.mask_dim, odin=True))
     source["criterion.empty_weight"] = torch.ones(21)
     return source
+
+
+TINY_ROBERTA = Path(__file__).parent / "fixtures" / "tiny_roberta"
+
+
+def official_joint_state(closed: dict[str, torch.Tensor], *, layers: int, max_tokens: int = 128,
+                         roberta: Path = TINY_ROBERTA) -> dict[str, torch.Tensor]:
+    """An open-vocabulary ODIN checkpoint (the joint ScanNet + COCO layout, MODEL.OPEN_VOCAB)
+    made from a closed one: the class head becomes Linear(d, d), plus the text projector, the
+    token positions, one text cross-attention per decoder layer and the frozen RoBERTa's own
+    weights under ``lang_encoder.text_encoder`` (the names of the official module's state dict,
+    tests/fixtures/odin_official_open_vocab.safetensors)."""
+    from safetensors.torch import load_file
+
+    make, p = DistinctValues(), "sem_seg_head.predictor."
+    d = closed[p + "class_embed.weight"].shape[1]
+    encoder = load_file(str(roberta / "model.safetensors"))
+    hidden = encoder["embeddings.word_embeddings.weight"].shape[1]
+    state = {k: v for k, v in closed.items() if not k.startswith(p + "class_embed.")}
+    state[p + "class_embed.weight"], state[p + "class_embed.bias"] = make(d, d), make(d)
+    state[p + "lang_encoder.text_projector.0.weight"] = make(d, hidden)
+    state[p + "lang_encoder.text_projector.0.bias"] = make(d)
+    state[p + "lang_pos_embed.weight"] = make(max_tokens, d)
+    for i in range(layers):
+        q = f"{p}transformer_text_cross_attention_layers.{i}."
+        state[q + "multihead_attn.in_proj_weight"], state[q + "multihead_attn.in_proj_bias"] = make(3 * d, d), make(3 * d)
+        state[q + "multihead_attn.out_proj.weight"], state[q + "multihead_attn.out_proj.bias"] = make(d, d), make(d)
+        state[q + "norm.weight"], state[q + "norm.bias"] = make(d), make(d)
+    state.update({f"{p}lang_encoder.text_encoder.{k}": v for k, v in encoder.items()})
+    return state
+
+
+JOINT_EXPECTED = {  # official -> ours for the open-vocabulary head, written out by hand
+    "sem_seg_head.predictor.class_embed.weight": "mask_decoder.class_head.class_embed.weight",
+    "sem_seg_head.predictor.lang_encoder.text_projector.0.bias": "mask_decoder.class_head.text_encoder.proj.bias",
+    "sem_seg_head.predictor.lang_pos_embed.weight": "mask_decoder.class_head.text_encoder.pos_embed.weight",
+    "sem_seg_head.predictor.transformer_text_cross_attention_layers.2.multihead_attn.in_proj_weight":
+        "mask_decoder.transformer_text_cross_attention_layers.2.multihead_attn.in_proj_weight",
+    "sem_seg_head.predictor.transformer_text_cross_attention_layers.0.norm.bias":
+        "mask_decoder.transformer_text_cross_attention_layers.0.norm.bias",
+}
+
+
+def test_official_joint_checkpoint_names_map_to_our_text_head():
+    """Pure renames (no encoder needed): the open-vocabulary keys land on the text head, the
+    frozen RoBERTa is dropped (loaded from a folder and compared instead), and a joint
+    checkpoint refuses class rows (its classes are its prompt)."""
+    from odinseg.model.convert import is_open_vocab_checkpoint, rename_odin_predictor, select_class_rows
+
+    closed = official_odin_resnet18_state(odin_tiny_model())
+    joint = official_joint_state(closed, layers=odin_tiny_model().config.decoder.layers)
+    prefix = "sem_seg_head.predictor."
+    for official, ours in JOINT_EXPECTED.items():
+        assert "mask_decoder." + rename_odin_predictor(official[len(prefix):]) == ours
+    assert rename_odin_predictor("lang_encoder.text_encoder.embeddings.word_embeddings.weight") is None
+    assert is_open_vocab_checkpoint(joint) and not is_open_vocab_checkpoint(closed)
+    with pytest.raises(InputError, match="open-vocabulary checkpoint has no class rows"):
+        select_class_rows(joint, list(range(20)))
 
 
 ODIN_EXPECTED = {  # official -> ours, written out by hand

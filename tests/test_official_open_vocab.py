@@ -12,6 +12,7 @@ Skipped without transformers."""
 from __future__ import annotations
 
 import ast
+import re
 import dataclasses
 from pathlib import Path
 
@@ -200,3 +201,101 @@ def test_a_different_text_encoder_is_refused(official):
         convert.check_text_encoder(source, encoder, folder="f")
     with pytest.raises(InputError, match="class_rows: an open-vocabulary checkpoint"):
         convert.convert_odin(official_source(tensors), model, class_rows=list(range(20)))
+
+
+# ---------------------------------------------------------------------------- the joint checkpoint
+
+
+@pytest.fixture(scope="module")
+def joint(tmp_path_factory):
+    """A seeded open-vocabulary checkpoint in the official joint layout (odin_tiny's sizes,
+    tests/test_reproduce_kit.tiny_official_checkpoint) and its convert-weights folder."""
+    from odinseg.cli import main
+    from tests.test_reproduce_kit import tiny_official_checkpoint
+
+    folder = tmp_path_factory.mktemp("joint")
+    source = folder / "scannet_coco_joint.pth"
+    tiny_official_checkpoint(source, "scannet20", open_vocab=True)
+    out = folder / "ckpt"
+    assert main(["convert-weights", str(source), str(out), "--format", "odin", "--preset", "odin_tiny",
+                 "--classes", "scannet20", "--text-encoder", str(TINY_ROBERTA)]) == 0
+    return source, out
+
+
+def test_joint_checkpoint_converts_with_odins_prompt(joint):
+    from odinseg.checkpoint import build_model
+    from odinseg.data.classes import scannet20
+
+    source, folder = joint
+    model, classes, _ = build_model(folder)
+    head = model.mask_decoder.class_head
+    assert model.config.token_mode == "official" and model.config.class_head.kind == "text"
+    assert head.text_encoder.config == dataclasses.replace(head.text_encoder.config, path=str(TINY_ROBERTA.resolve()),
+                                                           max_tokens=128, prompt_mode="official")
+    # ODIN's ScanNet-20 prompt verbatim (odin/global_vars.py NAME_MAP20), in its class order;
+    # model class i is the class list's id i, named as our benchmark names it
+    assert head.class_names[12:17] == ("refridgerator", "shower curtain", "toilet", "sink", " bathtub")
+    assert classes.ids == (3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33, 34, 36, 39, 1, 2)
+    assert [classes.name_of(i) for i in classes.ids] == [scannet20().name_of(i) for i in classes.ids]
+    official = torch.load(source, weights_only=True)["model"]
+    for theirs, ours in (("lang_pos_embed.weight", head.text_encoder.pos_embed.weight),
+                         ("lang_encoder.text_projector.0.weight", head.text_encoder.proj.weight),
+                         ("class_embed.weight", head.class_embed.weight),
+                         ("transformer_text_cross_attention_layers.1.norm.bias",
+                          model.mask_decoder.transformer_text_cross_attention_layers[1].norm.bias)):
+        assert torch.equal(official["sem_seg_head.predictor." + theirs], ours.detach())
+
+
+def test_joint_checkpoint_segments_and_evaluates(joint, tmp_path):
+    """odinseg segment on a scene folder with the converted checkpoint: ScanNet-20 instances
+    (wall and floor never instances) scored through the text head."""
+    import json
+
+    from odinseg.cli import main
+    from tests.test_inference_api import room_scene
+    from tests.test_inference_cli import write_plain_folder
+
+    _, folder = joint
+    frames = write_plain_folder(room_scene(num_views=2, hw=(24, 32)), tmp_path / "frames")
+    out = tmp_path / "out"
+    assert main(["segment", str(frames), "--out", str(out), "--checkpoint", str(folder), "--short-edge", "0",
+                 "--min-score", "0"]) == 0
+    predictions = json.loads((out / "predictions.json").read_text())
+    assert predictions["class_list"] == "scannet20" and predictions["num_instances"] > 0
+    labels = {i["label"] for i in predictions["instances"]}
+    assert labels and not labels & {"wall", "floor"}
+
+
+@pytest.mark.parametrize("case", ["no encoder", "closed checkpoint", "label set", "other encoder"])
+def test_joint_conversion_errors_are_one_line(joint, tmp_path, capsys, case):
+    import shutil
+
+    import transformers
+
+    from odinseg.cli import main
+    from tests.test_reproduce_kit import tiny_official_checkpoint
+
+    source, _ = joint
+    args = ["convert-weights", str(source), str(tmp_path / "out"), "--format", "odin", "--preset", "odin_tiny",
+            "--classes", "scannet20", "--text-encoder", str(TINY_ROBERTA)]
+    if case == "no encoder":
+        args = args[:-2]
+        expected = "open-vocabulary ODIN checkpoint .*pass --text-encoder"
+    elif case == "closed checkpoint":
+        tiny_official_checkpoint(tmp_path / "closed.pth", "scannet20")
+        args[1] = str(tmp_path / "closed.pth")
+        expected = "has no open-vocabulary text head"
+    elif case == "label set":
+        args[args.index("--classes") + 1] = "matterport3d"
+        expected = "prompt is known for 'scannet20' and 'coco'"
+    else:  # the same architecture and tokenizer, other weights: not the encoder it was trained with
+        other = tmp_path / "roberta"
+        shutil.copytree(TINY_ROBERTA, other)
+        config = transformers.RobertaConfig.from_pretrained(str(other))
+        torch.manual_seed(1)
+        transformers.RobertaModel(config).save_pretrained(str(other))
+        args[-1] = str(other)
+        expected = "text encoder .* differs from .*roberta-base folder the checkpoint was trained with"
+    assert main(args) != 0
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and re.search(expected, err), err

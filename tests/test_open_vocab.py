@@ -146,7 +146,7 @@ def test_class_head_config_exchange():
     config = open_vocab_config(tiny_config(), encoder_path="/some/folder", max_tokens=128)
     data = config_to_dict(config)
     assert data["class_head"] == {"kind": "text", "temperature": 0.07, "class_names": [],
-                                  "text_encoder": {"path": "/some/folder", "max_tokens": 128}}
+                                  "text_encoder": {"path": "/some/folder", "max_tokens": 128, "prompt_mode": "ours"}}
     assert config_from_dict(ODINConfig, data) == config
     assert config_from_dict(ODINConfig, {"num_classes": 3}).class_head.kind == "linear"
     with pytest.raises(InputError, match="num_classes=3 names"):

@@ -9,9 +9,11 @@ else as written). The numbers are not checked: that needs the real data and weig
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import re
 import shlex
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -65,25 +67,29 @@ def argv(line: str, paths: dict[str, Path], group: str, *, tiny: bool = True) ->
     return out
 
 
-def tiny_official_checkpoint(path: Path, classes: str) -> None:
+def tiny_official_checkpoint(path: Path, classes: str, *, open_vocab: bool = False) -> None:
     """An official ODIN checkpoint (ResNet-18 at odin_tiny's sizes) with random weights and the
-    class head of ``classes``."""
-    from test_convert import official_odin_resnet18_state
+    class head of ``classes``; ``open_vocab``: the joint ScanNet + COCO layout instead (the text
+    head, with tests/fixtures/tiny_roberta as its frozen RoBERTa, test_convert.official_joint_state)."""
+    from test_convert import official_joint_state, official_odin_resnet18_state
 
     from odinseg.data.classes import CLASS_LISTS
     from odinseg.model.odin import ODIN
     from odinseg.model.presets import odin_tiny
 
     torch.manual_seed(0)
-    state = official_odin_resnet18_state(ODIN(odin_tiny(num_classes=20)))
+    model = ODIN(odin_tiny(num_classes=20))
+    state = official_odin_resnet18_state(model)
     num = len(CLASS_LISTS[classes]())
     generator = torch.Generator().manual_seed(num)
     d = state["sem_seg_head.predictor.class_embed.weight"].shape[1]
     state["sem_seg_head.predictor.class_embed.weight"] = torch.randn(num + 1, d, generator=generator)
     state["sem_seg_head.predictor.class_embed.bias"] = torch.randn(num + 1, generator=generator)
     state["criterion.empty_weight"] = torch.ones(num + 1)
+    if open_vocab:
+        state = official_joint_state(state, layers=model.config.decoder.layers)
     for key, value in state.items():  # tame the values so that activations stay finite
-        if not value.is_floating_point():
+        if not value.is_floating_point() or ".lang_encoder.text_encoder." in key:  # RoBERTa: the folder's
             continue
         if key.endswith("running_var") or (value.dim() == 1 and key.endswith(".weight")):
             state[key] = torch.ones_like(value)  # norm scales and variances
@@ -95,6 +101,7 @@ def tiny_official_checkpoint(path: Path, classes: str) -> None:
     torch.save({"model": state, "iteration": 1}, path)
 
 
+TINY_ROBERTA = Path(__file__).parent / "fixtures" / "tiny_roberta"
 MASK2FORMER_FIXTURES = {"mask2former_r50": "mask2former_official_parity.safetensors",
                         "mask2former_swin_b": "mask2former_swin_b_official_parity.safetensors"}
 
@@ -167,7 +174,7 @@ def test_the_page_lists_every_dataset_and_row():
     groups = doc_commands()
     assert set(groups) == {"scannet", "matterport3d", "s3dis", "ai2thor", "coco"}
     counts = {g: sum(line.startswith("odinseg evaluate") for line in lines) for g, lines in groups.items()}
-    assert counts == {"scannet": 6, "matterport3d": 4, "s3dis": 3, "ai2thor": 2, "coco": 2}
+    assert counts == {"scannet": 7, "matterport3d": 4, "s3dis": 3, "ai2thor": 2, "coco": 3}
     for group, lines in groups.items():
         if group != "coco":  # COCO needs no preparation
             assert lines[0].startswith("odinseg prepare ")  # prepared before converting and evaluating
@@ -179,12 +186,21 @@ def test_every_command_runs_end_to_end(group, tmp_path, capsys):
     paths = {name: tmp_path / name.lower() for name in ("RAW", "DATA", "WEIGHTS", "CKPT", "RUNS")}
     write_raw(group, paths["RAW"] / group)
     runs = []
+    joint_checkpoints = set()  # converted only where transformers is installed (the openvocab extra)
     for line in doc_commands()[group]:
         args = argv(line, paths, group)
-        if args[0] == "convert-weights" and "mask2former" in args:
+        if "--text-encoder" in args and args[0] == "convert-weights":  # the joint checkpoint: needs transformers
+            if importlib.util.find_spec("transformers") is None:
+                joint_checkpoints.add(args[2])
+                continue
+            shutil.copytree(TINY_ROBERTA, args[args.index("--text-encoder") + 1], dirs_exist_ok=True)
+            tiny_official_checkpoint(Path(args[1]), args[args.index("--classes") + 1], open_vocab=True)
+        elif args[0] == "convert-weights" and "mask2former" in args:
             tiny_mask2former_checkpoint(Path(args[1]), args[args.index("--preset") + 1])
         elif args[0] == "convert-weights":
             tiny_official_checkpoint(Path(args[1]), args[args.index("--classes") + 1])
+        elif args[0] == "evaluate" and args[args.index("--checkpoint") + 1] in joint_checkpoints:
+            continue
         assert main(args) == 0, f"docs/reproduce.md: {line}\n{capsys.readouterr().err}"
         if args[0] == "evaluate":
             runs.append((Path(args[args.index("--out") + 1]), args))
