@@ -668,7 +668,11 @@ def test_official_joint_checkpoint_names_map_to_our_text_head():
     """Pure renames (no encoder needed): the open-vocabulary keys land on the text head, the
     frozen RoBERTa is dropped (loaded from a folder and compared instead), and a joint
     checkpoint refuses class rows (its classes are its prompt)."""
-    from odinseg.model.convert import is_open_vocab_checkpoint, rename_odin_predictor, select_class_rows
+    from odinseg.model.convert import (
+        is_open_vocab_checkpoint,
+        rename_odin_predictor,
+        select_class_rows,
+    )
 
     closed = official_odin_resnet18_state(odin_tiny_model())
     joint = official_joint_state(closed, layers=odin_tiny_model().config.decoder.layers)

@@ -12,8 +12,8 @@ Skipped without transformers."""
 from __future__ import annotations
 
 import ast
-import re
 import dataclasses
+import re
 from pathlib import Path
 
 import pytest

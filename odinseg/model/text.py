@@ -81,6 +81,11 @@ def official_clean_name(name: str) -> str:
     return re.sub(r"\(.*\)", "", name).replace("_", " ").replace("  ", " ")
 
 
+def _check_mode(mode: str) -> None:
+    if mode not in PROMPT_MODES:
+        raise InputError(f"class_head.text_encoder.prompt_mode: expected one of {PROMPT_MODES}, got {mode!r}")
+
+
 def _check_names(class_names: Sequence[str]) -> None:
     if isinstance(class_names, str) or len(class_names) == 0:
         raise InputError(f"class_names: expected a non-empty list of names, got {class_names!r}")
@@ -93,8 +98,7 @@ def build_prompt(class_names: Sequence[str], *, mode: str = "ours") -> Prompt:
     """The detection prompt of ``class_names`` (C names) with ``BACKGROUND`` appended; ``mode``
     "official": ODIN's cleaning, names kept as given otherwise (duplicates allowed, as there)."""
     _check_names(class_names)
-    if mode not in PROMPT_MODES:
-        raise InputError(f"class_head.text_encoder.prompt_mode: expected one of {PROMPT_MODES}, got {mode!r}")
+    _check_mode(mode)
     if mode == "official":
         return join_names([official_clean_name(name) for name in [*class_names, BACKGROUND]])
     names = []
@@ -137,11 +141,11 @@ def token_classes(offsets: torch.Tensor, spans: Sequence[tuple[int, int]]) -> to
 
 def _first_token(encoding, chars: Sequence[int]) -> int | None:
     """The token of the first of ``chars`` that lies in one; None when none does or a look-up
-    fails (an index past the text), which ends the search as in ODIN."""
+    fails, which ends the search as in ODIN (a negative index: an empty name at the start)."""
     for char in chars:
         try:
             token = encoding.char_to_token(char)
-        except Exception:  # tokenizers raises on indices outside the text
+        except (OverflowError, IndexError, ValueError):  # tokenizers: OverflowError below 0
             return None
         if token is not None:
             return token
@@ -238,9 +242,7 @@ class TextEncoder(nn.Module):
 
     def __init__(self, config: TextEncoderConfig, *, dim: int) -> None:
         super().__init__()
-        if config.prompt_mode not in PROMPT_MODES:
-            raise InputError(f"class_head.text_encoder.prompt_mode: expected one of {PROMPT_MODES}, "
-                             f"got {config.prompt_mode!r}")
+        _check_mode(config.prompt_mode)
         tokenizer, encoder = load_local_encoder(config.path)
         limit = getattr(encoder.config, "max_position_embeddings", config.max_tokens)
         if getattr(encoder.config, "model_type", "") in ROBERTA_LIKE:
