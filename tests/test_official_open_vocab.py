@@ -157,15 +157,19 @@ def test_2d_class_and_mask_logits_match(official, ours):
         assert_matches(mask_logits, tensors[f"{name}.2d.mask_logits"][:, :, :, 0], f"{name} 2D mask logits")
 
 
-def test_our_prompt_mode_does_not_reproduce_the_checkpoint():
+def test_our_prompt_mode_does_not_reproduce_the_checkpoint(official, ours):
     """The official switch matters: our prompt (lowercased, stripped, "__background__" as
-    typed, chunked) on the same weights moves the ScanNet-20 class logits far off."""
-    tensors, meta = _load(FIXTURE)
-    model = converted_decoder_model(tensors, meta, torch.float32)
+    typed) on the same weights moves the ScanNet-20 class logits far off."""
+    tensors, meta = official
+    model, _ = ours
     names = prompts(meta)["scannet20"]
     official_text = encode_classes(model, names)
-    model.mask_decoder.class_head.text_encoder.config.prompt_mode = "ours"
-    ours_text = encode_classes(model, names)
+    config = model.mask_decoder.class_head.text_encoder.config
+    config.prompt_mode = "ours"
+    try:
+        ours_text = encode_classes(model, names)
+    finally:
+        config.prompt_mode = "official"
     assert ours_text.prompt.text != official_text.prompt.text
     maps = [tensors[f"decoder2d.input_{i}"] for i in range(3)]
     with torch.no_grad():
@@ -185,11 +189,9 @@ def test_official_cleaning():
         build_prompt(["chair"], mode="glip")
 
 
-def test_a_different_text_encoder_is_refused(official):
-    tensors, meta = official
-    if tensors["scannet20.3d.class_logits"].dtype != torch.float32:
-        pytest.skip("one precision is enough")
-    model = converted_decoder_model(tensors, meta, torch.float32)
+def test_a_different_text_encoder_is_refused(official, ours):
+    tensors, _ = official
+    model, _ = ours
     encoder = model.mask_decoder.class_head.text_encoder.encoder
     source = official_source(tensors)
     key = TEXT_ENCODER_PREFIX + "encoder.layer.0.attention.self.query.weight"
@@ -237,6 +239,9 @@ def test_joint_checkpoint_converts_with_odins_prompt(joint):
     assert head.class_names[12:17] == ("refridgerator", "shower curtain", "toilet", "sink", " bathtub")
     assert classes.ids == (3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33, 34, 36, 39, 1, 2)
     assert [classes.name_of(i) for i in classes.ids] == [scannet20().name_of(i) for i in classes.ids]
+    pairs = dict(zip(head.class_names, classes.names, strict=True))  # prompt name -> benchmark name
+    assert pairs["refridgerator"] == "refrigerator" and pairs[" bathtub"] == "bathtub" and pairs["wall"] == "wall"
+    assert classes.stuff_classes == (18, 19)  # wall and floor: never instances
     official = torch.load(source, weights_only=True)["model"]
     for theirs, ours in (("lang_pos_embed.weight", head.text_encoder.pos_embed.weight),
                          ("lang_encoder.text_projector.0.weight", head.text_encoder.proj.weight),
