@@ -217,18 +217,19 @@ def convert_checkpoint(source: Mapping, *, fmt: str, preset: str, classes: str |
     class_list = CLASS_LISTS[classes]()
     config = build_preset(preset, num_classes=len(class_list.ids))
     open_vocab = fmt == "odin" and convert.is_open_vocab_checkpoint(source)
-    if open_vocab != (text_encoder is not None):
+    if open_vocab and text_encoder is None:
         raise InputError(f"{name}: an open-vocabulary ODIN checkpoint (lang_encoder.* keys): pass --text-encoder "
-                         "FOLDER, a local roberta-base folder" if open_vocab else
-                         f"--text-encoder: {name} has no open-vocabulary text head; leave the option out")
+                         "FOLDER, a local roberta-base folder")
+    if text_encoder is not None and not open_vocab:
+        raise InputError(f"--text-encoder: {name} has no open-vocabulary text head; leave the option out")
     if fmt == "odin":
         config.token_mode = "official"
     if open_vocab:
         from odinseg.model.open_vocab import open_vocab_config
 
         class_list, prompt = convert.odin_prompt(class_list)
-        config = open_vocab_config(config, encoder_path=str(Path(text_encoder).expanduser().resolve()),
-                                   class_names=prompt,
+        encoder_path = str(Path(text_encoder).expanduser().resolve())  # config.yaml works from any folder
+        config = open_vocab_config(config, encoder_path=encoder_path, class_names=prompt,
                                    max_tokens=convert.open_vocab_max_tokens(source), prompt_mode="official")
     torch.manual_seed(0)
     model = ODIN(config)

@@ -251,9 +251,10 @@ def test_joint_checkpoint_converts_with_odins_prompt(joint):
         assert torch.equal(official["sem_seg_head.predictor." + theirs], ours.detach())
 
 
-def test_joint_checkpoint_segments_and_evaluates(joint, tmp_path):
+def test_joint_checkpoint_segments_a_scene(joint, tmp_path):
     """odinseg segment on a scene folder with the converted checkpoint: ScanNet-20 instances
-    (wall and floor never instances) scored through the text head."""
+    (wall and floor never instances) scored through the text head; evaluate runs in
+    tests/test_reproduce_kit.py (the docs/reproduce.md joint rows)."""
     import json
 
     from odinseg.cli import main
