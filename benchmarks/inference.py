@@ -1,10 +1,38 @@
-"""Inference benchmark: memory and time against the number of frames, streaming map vs one pass.
+"""Inference benchmark: ``odinseg segment`` end to end, ODIN-R50 against its backbone, and the
+stream's memory and time against the number of frames.
 
-    python benchmarks/inference.py [--scan new-area|loop] [--frames 60 240 480] [--model shipped|random]
-                                   [--baseline 60] [--interleaved] [--size 240 320] [--against DIR]
-                                   [--json OUT]
+    python benchmarks/inference.py [--parts segment r50 stream] [--against DIR] [--json OUT]
+        segment: [--scenes redwood tum sun synth] [--segment-threads 1] [--repeats 1]
+        stream:  [--scan new-area|loop] [--frames 60 240 480] [--model shipped|random]
+                 [--baseline 60] [--interleaved] [--size 240 320] [--threads 2]
 
-Frames: an analytic box room, depth by exact ray casting, random colours.
+``--against DIR``: every part runs again with the odinseg package of DIR (e.g. the commit
+before a change: ``git worktree add /tmp/base HEAD~1``, or ``git archive HEAD~1 | tar -x -C
+/tmp/base``), each in its own process, for a before/after table from one run on one machine.
+
+**segment** (``--parts segment``): ``python -m odinseg segment SCENE --out OUT`` with the
+shipped model, a fresh process per run as a user would start it, on the real frames of the
+test suite (``tests/fixtures/captures``: the five 640x480 Redwood / ICL-NUIM frames, one TUM
+RGB-D Kinect frame, one SUN RGB-D frame; sensor-cloud targets) and on a 25-view 240x320
+synthetic room (``odinseg synth --seed 0``, its mesh vertices as targets, written once into
+``--work``). The child wraps the pipeline's functions (``STAGES``, names every version since
+the streaming work has) with timers and reports each stage's own wall and CPU time (a nested
+stage's time is taken out of its parent's): start-up (the interpreter, torch and the odinseg
+modules imported before ``main``), reading, loading the model, preparation (re-centring, the
+pass over the depth: sensor cloud, pixel -> point map, floor), targets (normals,
+superpoints), resizing the views, the model (minus the transfer and the decoding), the
+sensor-to-target transfer inside the model, postprocess (decoding, merging passes), writing
+the outputs; "other" is the rest (imports made inside ``run``, printing). Totals are the
+child's resource usage (``RUSAGE_CHILDREN``), wall from start to exit. With ``--against``
+each scene runs ours and theirs in turn (``--repeats`` times, the minimum CPU kept) and the
+outputs are compared: the same instances means the same labels, ScanNet mask files equal
+bit for bit, scores within 1e-5, and the same semantic labels.
+
+**r50** (``--parts r50``): ODIN-R50's forward over 25 views at 240x320 against its backbone,
+measured by ``benchmarks/model.py`` (called as a subprocess; this file only prints its row).
+
+**stream** (``--parts stream``): frames of an analytic box room, depth by exact ray casting,
+random colours.
 
 - ``--scan new-area`` (default): an 8 x 6 x 2.6 m room seen by a camera that walks one
   480-frame loop round its centre looking out at the walls and floor, so every stretch of
@@ -172,6 +200,277 @@ def _child(call: str, code_root: Path | None = None):
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
+# ---------------------------------------------------------------------------- segment end to end
+
+CAPTURES = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "captures"
+REAL_SCENES = {"redwood": CAPTURES / "open3d_redwood_livingroom1",
+               "tum": CAPTURES / "open3d_tum_freiburg3_long_office_household",
+               "sun": CAPTURES / "open3d_sun_rgbd_sample"}
+SYNTH_OPTIONS = ["--scenes", "1", "--seed", "0", "--frames", "25", "--height", "240", "--width", "320"]
+# stage -> the functions timed as it: (module, attribute, modules that bind the name at import)
+STAGES = {
+    "read": [("odinseg.data.formats", "read_scene", ())],
+    "load model": [("odinseg.inference.api", "load_model", ())],
+    "prepare": [("odinseg.inference.api", "Segmenter.prepare_scene", ())],
+    "targets": [("odinseg.inference.api", "Segmenter.prepare_targets", ())],
+    "resize views": [("odinseg.inference.api", "Segmenter._model_views", ())],
+    "model": [("odinseg.inference.api", "Segmenter._run_pass", ())],
+    "transfer": [("odinseg.model.target", "transfer_to_targets", ("odinseg.model.odin",))],
+    "postprocess": [("odinseg.model.postprocess", "decode_scene", ()),
+                    ("odinseg.inference.api", "_merge_passes", ())],
+    "write": [("odinseg.inference.outputs", "write_scene_outputs", ())],
+}
+
+
+def timed_segment(argv: list[str], report: str) -> None:
+    """In a fresh process: ``odinseg segment argv`` with every ``STAGES`` function timed; writes
+    {stage: [wall s, CPU s]} (each stage's own time) and the start-up cost to ``report``."""
+    import functools
+    import importlib
+
+    startup = [time.time(), time.process_time()]
+    totals: dict[str, list[float]] = {}
+    stack: list[list[float]] = []  # per open stage: [wall, CPU] spent in stages nested inside it
+
+    def timer(name, fn):
+        @functools.wraps(fn)
+        def timed(*args, **kwargs):
+            wall, cpu = time.perf_counter(), time.process_time()
+            stack.append([0.0, 0.0])
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+                inner = stack.pop()
+                own = totals.setdefault(name, [0.0, 0.0])
+                own[0] += wall - inner[0]
+                own[1] += cpu - inner[1]
+                if stack:
+                    stack[-1][0] += wall
+                    stack[-1][1] += cpu
+        return timed
+
+    missing = []
+    for name, targets in STAGES.items():
+        for module_name, attribute, bound_in in targets:
+            owner = importlib.import_module(module_name)
+            *path, leaf = attribute.split(".")
+            for part in path:
+                owner = getattr(owner, part)
+            if not hasattr(owner, leaf):
+                missing.append(f"{module_name}.{attribute}")
+                continue
+            wrapped = timer(name, getattr(owner, leaf))
+            setattr(owner, leaf, wrapped)
+            for other in bound_in:
+                setattr(importlib.import_module(other), leaf, wrapped)
+    from odinseg.cli import main
+
+    startup = [time.time() - startup[0], time.process_time()]  # CPU from the process's start
+    code = main(["segment", *argv])
+    Path(report).write_text(json.dumps({"code": code, "stages": totals, "startup": startup,
+                                        "not_timed": missing}))
+
+
+def _bytecode_env() -> dict:
+    """The environment of a timed child: bytecode read and written (``__pycache__``, which git
+    ignores) as an installed package has it, even where PYTHONDONTWRITEBYTECODE is set;
+    otherwise every run would compile odinseg's modules from source."""
+    return {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
+def _compile(code_root: Path) -> None:
+    """Byte-compile the odinseg package of ``code_root`` (and this file) before the timed runs."""
+    subprocess.run([sys.executable, "-m", "compileall", "-q", str(code_root.resolve() / "odinseg"),
+                    str(Path(__file__).resolve())], check=True, capture_output=True, env=_bytecode_env())
+
+
+def _run_segment(scene: Path, out: Path, code_root: Path, threads: int) -> dict:
+    """One ``odinseg segment`` in a fresh process (the odinseg of ``code_root``): totals from
+    the child's resource usage, stages from its report."""
+    import resource
+
+    report = out.with_suffix(".timing.json")
+    root = code_root.resolve()
+    code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); sys.path.insert(0, {str(root)!r}); "
+            f"import inference; inference.timed_segment(sys.argv[1:-1], sys.argv[-1])")
+    argv = [str(scene), "--out", str(out), "--overwrite", str(report)]
+    env = {**_bytecode_env(), "PYTHONPATH": str(root), "OMP_NUM_THREADS": str(threads),
+           "MKL_NUM_THREADS": str(threads)}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    start = time.perf_counter()
+    done = subprocess.run([sys.executable, "-W", "ignore", "-c", code, *argv], capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if done.returncode:
+        raise SystemExit(f"segment {scene} with {root} failed: {(done.stderr.strip().splitlines() or ['?'])[-1]}")
+    timing = json.loads(report.read_text())
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    stages = {"start-up": timing["startup"], **timing["stages"]}
+    stages["other"] = [wall - sum(w for w, _ in stages.values()), cpu - sum(c for _, c in stages.values())]
+    return {"wall_s": wall, "cpu_s": cpu, "peak_mb": after.ru_maxrss / 1024, "stages": stages,
+            "not_timed": timing["not_timed"], "printed": done.stdout}
+
+
+def _scannet_outputs(out: Path) -> dict:
+    """The instances of an ``odinseg segment`` output folder: labels, scores, masks [K,M] bool
+    (from the ScanNet mask files), semantic labels [M]."""
+    import numpy as np
+
+    predictions = json.loads((out / "predictions.json").read_text())
+    scene = predictions["scene_id"]
+    rows = [line.split() for line in (out / "scannet" / "instance" / f"{scene}.txt").read_text().splitlines()]
+
+    def digits(path: Path):  # one 0/1 (or label id) per line
+        return np.array(path.read_text().split(), dtype=np.int64)
+
+    masks = np.stack([digits(out / "scannet" / "instance" / row[0]) for row in rows]) == 1 if rows else None
+    return {"labels": [int(row[1]) for row in rows], "scores": np.array([float(row[2]) for row in rows]),
+            "masks": masks, "semantic": digits(out / "scannet" / "semantic" / f"{scene}.txt"),
+            "num_points": predictions["num_points"]}
+
+
+def same_instances(ours: Path, theirs: Path, score_tolerance: float = 1e-5) -> str:
+    """"same" when two segment outputs hold the same instances (labels, masks bit for bit,
+    scores within ``score_tolerance``, semantic labels), else what differs."""
+    import numpy as np
+
+    a, b = _scannet_outputs(ours), _scannet_outputs(theirs)
+    if a["num_points"] != b["num_points"]:
+        return f"target points differ ({a['num_points']} vs {b['num_points']})"
+    if a["labels"] != b["labels"]:
+        return f"labels differ ({len(a['labels'])} vs {len(b['labels'])} instances)"
+    if a["masks"] is not None and not np.array_equal(a["masks"], b["masks"]):
+        changed = int((a["masks"] != b["masks"]).any(1).sum())
+        return f"{changed} of {len(a['labels'])} masks differ"
+    if a["scores"].size and np.abs(a["scores"] - b["scores"]).max() > score_tolerance:
+        return f"scores differ by up to {np.abs(a['scores'] - b['scores']).max():.2g}"
+    if not np.array_equal(a["semantic"], b["semantic"]):
+        return f"semantic labels differ on {int((a['semantic'] != b['semantic']).sum())} points"
+    return "same"
+
+
+def segment_scenes(names: list[str], work: Path) -> dict[str, Path]:
+    """Scene folders by name; ``synth`` is written into ``work`` once (this checkout's synth)."""
+    scenes = {}
+    for name in names:
+        if name != "synth":
+            scenes[name] = REAL_SCENES[name]
+            continue
+        folder = work / "synth_25x240x320"
+        if not (folder / "scene0000_00").is_dir():
+            subprocess.run([sys.executable, "-m", "odinseg", "synth", "--out", str(folder), *SYNTH_OPTIONS,
+                            "--no-progress", "--overwrite"], check=True, capture_output=True,
+                           env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+        scenes[name] = folder / "scene0000_00"
+    return scenes
+
+
+def measure_segment(names: list[str], work: Path, against: Path | None, threads: int, repeats: int) -> dict:
+    """Every scene through ours (and ``against``), alternating, ``repeats`` times each; the
+    run with the least CPU is kept."""
+    roots = {"ours": Path(__file__).resolve().parents[1], **({"against": against} if against else {})}
+    for root in roots.values():
+        _compile(root)
+    results = {}
+    for name, scene in segment_scenes(names, work).items():
+        runs = {}
+        for _ in range(repeats):
+            for which, root in roots.items():
+                run = _run_segment(scene, work / f"{name}_{which}", root, threads)
+                if which not in runs or run["cpu_s"] < runs[which]["cpu_s"]:
+                    runs[which] = run
+        row = {which: {k: v for k, v in run.items() if k != "printed"} for which, run in runs.items()}
+        predictions = json.loads((work / f"{name}_ours" / "predictions.json").read_text())
+        row.update(views=predictions["num_views"], points=predictions["num_points"],
+                   instances=len(predictions["instances"]))
+        if against:
+            row["same"] = same_instances(work / f"{name}_ours", work / f"{name}_against")
+        results[name] = row
+    return results
+
+
+def _print_segment(results: dict, against: str | None, threads: int) -> None:
+    print(f"odinseg segment end to end, shipped model, {threads} torch thread(s), a fresh process per run; "
+          f"CPU s (wall s), load average {os.getloadavg()[0]:.1f}")
+    header = f"{'scene':<8} {'views':>5} {'points':>7} {'inst':>4} | {'ours CPU':>8} {'(wall)':>7}"
+    if against:
+        header += f" | {'against':>8} {'(wall)':>7} | {'CPU ratio':>9} {'wall ratio':>10} | instances"
+    print(header)
+    for name, row in results.items():
+        ours = row["ours"]
+        line = (f"{name:<8} {row['views']:>5} {row['points']:>7} {row['instances']:>4} | {ours['cpu_s']:>8.2f} "
+                f"({ours['wall_s']:>5.1f})")
+        if against:
+            theirs = row["against"]
+            line += (f" | {theirs['cpu_s']:>8.2f} ({theirs['wall_s']:>5.1f}) | {ours['cpu_s'] / theirs['cpu_s']:>9.2f} "
+                     f"{ours['wall_s'] / theirs['wall_s']:>10.2f} | {row['same']}")
+        print(line)
+    for name, row in results.items():
+        print(f"{name}: stage CPU s (share)" + (" ours | against | ratio" if against else ""))
+        stages = list(dict.fromkeys([*row["ours"]["stages"], *(row["against"]["stages"] if against else [])]))
+        for stage in stages:
+            ours = row["ours"]["stages"].get(stage, [0.0, 0.0])[1]
+            line = f"  {stage:<13} {ours:>6.2f} ({100 * ours / row['ours']['cpu_s']:>4.1f}%)"
+            if against:
+                theirs = row["against"]["stages"].get(stage, [0.0, 0.0])[1]
+                ratio = f"{ours / theirs:.2f}" if theirs > 0.005 else "-"
+                line += f" | {theirs:>6.2f} ({100 * theirs / row['against']['cpu_s']:>4.1f}%) | {ratio:>5}"
+            print(line)
+        for which in ("ours", "against"):
+            if row.get(which, {}).get("not_timed"):
+                print(f"  {which}: not timed (absent in that version): {', '.join(row[which]['not_timed'])}")
+
+
+# ---------------------------------------------------------------------------- R50 against its backbone
+
+
+def measure_r50(threads: int, against: Path | None) -> dict:
+    """ODIN-R50 over 25 views at 240x320 against its backbone, from ``benchmarks/model.py``
+    (its ``--backbone`` row, added with issue 27; absent in older versions of that file, which
+    then report the forward only). Each code root's own model.py runs in its own process."""
+    rows = {}
+    for which, root in {"ours": Path(__file__).resolve().parents[1], **({"against": against} if against else {})}.items():
+        script = Path(root) / "benchmarks" / "model.py"
+        out = Path(os.environ.get("TMPDIR", "/tmp")) / f"odinseg_r50_{which}_{os.getpid()}.json"
+        options = ["--presets", "odin_r50", "--r50-views", "25", "--threads", str(threads), "--json", str(out)]
+        helped = subprocess.run([sys.executable, str(script), "--help"], capture_output=True, text=True,
+                                env={**os.environ, "PYTHONPATH": str(root)}).stdout
+        if "--backbone" in helped:
+            options.append("--backbone")
+        done = subprocess.run([sys.executable, str(script), *options], capture_output=True, text=True,
+                              env={**os.environ, "PYTHONPATH": str(root)})
+        if done.returncode:
+            rows[which] = {"error": (done.stderr.strip().splitlines() or ["?"])[-1]}
+            continue
+        rows[which] = json.loads(out.read_text())
+        out.unlink()
+    return rows
+
+
+def _r50_fields(report: dict) -> tuple[float | None, float | None]:
+    """(3D forward s, backbone s) of the 25-view odin_r50 rows of a benchmarks/model.py report
+    (``runs`` rows of mode ``3d`` and ``backbone``; None where absent)."""
+    seconds = {row["mode"]: row["seconds"] for row in report.get("runs", [])
+               if row.get("preset") == "odin_r50" and row.get("views") == 25}
+    return seconds.get("3d"), seconds.get("backbone")
+
+
+def _print_r50(rows: dict) -> None:
+    print("ODIN-R50, 25 views at 240x320, forward against its backbone (benchmarks/model.py):")
+    for which, report in rows.items():
+        if "error" in report:
+            print(f"  {which}: benchmarks/model.py failed: {report['error']}")
+            continue
+        forward, backbone = _r50_fields(report)
+        if forward is None:
+            print(f"  {which}: no 25-view odin_r50 row in benchmarks/model.py's report")
+        elif backbone is None:
+            print(f"  {which}: forward {forward:.2f} s; backbone: not measured by this benchmarks/model.py")
+        else:
+            print(f"  {which}: forward {forward:.2f} s, backbone {backbone:.2f} s, x{forward / backbone:.2f}")
+
+
 def _print_stream(title: str, rows: list[dict], one_pass: dict) -> None:
     print(title)
     print(f"{'frames':>6} | {'peak MB':>7} {'rss MB':>7} {'state MB':>8} {'map pts':>8} {'inst':>5} "
@@ -195,31 +494,9 @@ def _print_stream(title: str, rows: list[dict], one_pass: dict) -> None:
           f"from {first['frames']} to {last['frames']} frames")
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scan", choices=sorted(SCANS), default="new-area")
-    parser.add_argument("--frames", type=int, nargs="+", default=[60, 240, 480])
-    parser.add_argument("--model", choices=("shipped", "random"), default="shipped")
-    parser.add_argument("--baseline", type=int, nargs="*", default=[],
-                        help="frame counts for the one-pass baseline (it grows with the frames)")
-    parser.add_argument("--interleaved", action="store_true",
-                        help="also run the 30-views-per-pass default at the largest baseline count")
-    parser.add_argument("--size", type=int, nargs=2, default=[240, 320], metavar=("H", "W"))
-    parser.add_argument("--against", default=None, metavar="DIR",
-                        help="also stream with the odinseg package of DIR (a checkout of an earlier commit)")
-    parser.add_argument("--threads", type=int, default=2,
-                        help="torch threads (default 2; on cores other jobs keep busy, 1 avoids the stalls "
-                             "of a second thread waiting for a busy core)")
-    parser.add_argument("--json", default=None, help="write the results here")
-    args = parser.parse_args()
-    os.environ["ODINSEG_BENCH_THREADS"] = str(args.threads)
+def _print_streams(args, ours: list[dict], against: list[dict] | None, one_pass: dict,
+                   interleaved: dict | None) -> None:
     height, width = args.size
-    options = f"{height}, {width}, {args.scan!r}, {args.model!r}"
-    ours = _child(f"measure_stream({sorted(set(args.frames))}, {options})")
-    against = _child(f"measure_stream({sorted(set(args.frames))}, {options})", args.against) if args.against else None
-    one_pass = {n: _child(f"measure_batch({n}, {n}, {options})") for n in args.baseline}
-    interleaved = _child(f"measure_batch({max(args.baseline)}, 30, {options})") \
-        if args.baseline and args.interleaved else None
     print(f"{height}x{width} frames, scan {args.scan}, model {args.model}, {platform.machine()}, "
           f"{os.cpu_count()} cores, torch threads {args.threads}, load average {os.getloadavg()[0]:.1f}")
     _print_stream("ours:", ours, one_pass)
@@ -235,11 +512,63 @@ def main() -> None:
         low, high = min(one_pass), max(one_pass)
         print(f"one pass: peak memory x{one_pass[high]['peak_mb'] / one_pass[low]['peak_mb']:.2f} "
               f"from {low} to {high} frames")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--parts", nargs="+", choices=("segment", "r50", "stream"), default=["segment", "r50", "stream"],
+                        help="what to measure (default all three)")
+    parser.add_argument("--against", default=None, metavar="DIR",
+                        help="also run every part with the odinseg package of DIR (a checkout of an earlier commit)")
+    parser.add_argument("--scenes", nargs="+", choices=(*REAL_SCENES, "synth"), default=[*REAL_SCENES, "synth"],
+                        help="segment: the scenes (default all)")
+    parser.add_argument("--segment-threads", type=int, default=1,
+                        help="segment and r50: torch threads per run (default 1: process CPU time stays "
+                             "meaningful on shared cores)")
+    parser.add_argument("--repeats", type=int, default=1, help="segment: runs per scene and code (the least CPU kept)")
+    parser.add_argument("--work", default=None, metavar="DIR",
+                        help="segment: where the synthetic scene and the outputs go (default: a temporary folder)")
+    parser.add_argument("--scan", choices=sorted(SCANS), default="new-area")
+    parser.add_argument("--frames", type=int, nargs="+", default=[60, 240, 480])
+    parser.add_argument("--model", choices=("shipped", "random"), default="shipped")
+    parser.add_argument("--baseline", type=int, nargs="*", default=[],
+                        help="stream: frame counts for the one-pass baseline (it grows with the frames)")
+    parser.add_argument("--interleaved", action="store_true",
+                        help="stream: also run the 30-views-per-pass default at the largest baseline count")
+    parser.add_argument("--size", type=int, nargs=2, default=[240, 320], metavar=("H", "W"))
+    parser.add_argument("--threads", type=int, default=2,
+                        help="stream: torch threads (default 2; on cores other jobs keep busy, 1 avoids the stalls "
+                             "of a second thread waiting for a busy core)")
+    parser.add_argument("--json", default=None, help="write the results here")
+    args = parser.parse_args()
+    against = Path(args.against) if args.against else None
+    report: dict = {"machine": platform.platform(), "cores": os.cpu_count(), "against": args.against}
+    if "segment" in args.parts:
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="odinseg_segment_bench_") as scratch:
+            work = Path(args.work or scratch)
+            work.mkdir(parents=True, exist_ok=True)
+            report["segment"] = measure_segment(args.scenes, work, against, args.segment_threads, args.repeats)
+        report["segment_load_average"] = os.getloadavg()[0]
+        _print_segment(report["segment"], args.against, args.segment_threads)
+    if "r50" in args.parts:
+        report["r50"] = measure_r50(args.segment_threads, against)
+        _print_r50(report["r50"])
+    if "stream" in args.parts:
+        os.environ["ODINSEG_BENCH_THREADS"] = str(args.threads)
+        height, width = args.size
+        options = f"{height}, {width}, {args.scan!r}, {args.model!r}"
+        ours = _child(f"measure_stream({sorted(set(args.frames))}, {options})")
+        theirs = _child(f"measure_stream({sorted(set(args.frames))}, {options})", against) if against else None
+        one_pass = {n: _child(f"measure_batch({n}, {n}, {options})") for n in args.baseline}
+        interleaved = _child(f"measure_batch({max(args.baseline)}, 30, {options})") \
+            if args.baseline and args.interleaved else None
+        _print_streams(args, ours, theirs, one_pass, interleaved)
+        report["stream"] = {"size": args.size, "scan": args.scan, "model": args.model, "ours": ours,
+                            "against": theirs, "one_pass": list(one_pass.values()), "interleaved": interleaved}
     if args.json:
-        Path(args.json).write_text(json.dumps({"machine": platform.platform(), "size": args.size, "scan": args.scan,
-                                               "model": args.model, "ours": ours, "against": against,
-                                               "one_pass": list(one_pass.values()),
-                                               "interleaved": interleaved}, indent=1) + "\n")
+        Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
 
 
 if __name__ == "__main__":
