@@ -267,9 +267,15 @@ def timed_segment(argv: list[str], report: str) -> None:
     from odinseg.cli import main
 
     startup = [time.time() - startup[0], time.process_time()]  # CPU from the process's start
-    code = main(["segment", *argv])
-    Path(report).write_text(json.dumps({"code": code, "stages": totals, "startup": startup,
-                                        "not_timed": missing}))
+
+    def finish(code: int) -> None:
+        Path(report).write_text(json.dumps({"code": code, "stages": totals, "startup": startup,
+                                            "end": [time.time(), time.process_time()], "not_timed": missing}))
+
+    end_process = os._exit  # a command may end the process itself (odinseg.cli.main, FAST_EXIT)
+    os._exit = lambda code: (finish(code), end_process(code))
+    sys.argv = ["odinseg", "segment", *argv]  # main() as the console script calls it
+    finish(main())
 
 
 def _bytecode_env() -> dict:
@@ -300,13 +306,14 @@ def _run_segment(scene: Path, out: Path, code_root: Path, threads: int) -> dict:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     done = subprocess.run([sys.executable, "-W", "ignore", "-c", code, *argv], capture_output=True, text=True, env=env)
-    wall = time.perf_counter() - start
+    wall, end = time.perf_counter() - start, time.time()
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if done.returncode:
         raise SystemExit(f"segment {scene} with {root} failed: {(done.stderr.strip().splitlines() or ['?'])[-1]}")
     timing = json.loads(report.read_text())
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     stages = {"start-up": timing["startup"], **timing["stages"]}
+    stages["exit"] = [end - timing["end"][0], cpu - timing["end"][1]]  # interpreter teardown
     stages["other"] = [wall - sum(w for w, _ in stages.values()), cpu - sum(c for _, c in stages.values())]
     return {"wall_s": wall, "cpu_s": cpu, "peak_mb": after.ru_maxrss / 1024, "stages": stages,
             "not_timed": timing["not_timed"], "printed": done.stdout}

@@ -162,6 +162,23 @@ def test_console_entry_exit_code(tmp_path, checkpoint):
     assert done.stderr.strip().splitlines() == [f"odinseg segment: error: {tmp_path / 'missing.sens'}: not found"]
 
 
+def test_console_segment_ends_without_teardown_and_loses_nothing(tmp_path, checkpoint, scene, capsys):
+    """As a program, segment ends the process itself (FAST_EXIT, no interpreter teardown):
+    exit status 0, every printed line flushed into a pipe, and the same files as main()."""
+    folder = write_scannet_scene(scene, tmp_path / "room")
+    options = ["--checkpoint", str(checkpoint), "--short-edge", "0", "--min-score", "0"]
+    done = subprocess.run([sys.executable, "-m", "odinseg", "segment", str(folder), "--out", str(tmp_path / "cli"),
+                           *options], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert main(["segment", str(folder), "--out", str(tmp_path / "api"), *options]) == 0
+    printed = capsys.readouterr().out.replace(str(tmp_path / "api"), str(tmp_path / "cli"))
+    assert done.stdout.splitlines() == printed.splitlines()  # up to the last line, viewer: ...
+    files = sorted(p.relative_to(tmp_path / "api") for p in (tmp_path / "api").rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(tmp_path / "cli") for p in (tmp_path / "cli").rglob("*") if p.is_file())
+    for name in ("predictions.json", "instances.ply", "scannet/instance/room.txt", "scannet/semantic/room.txt"):
+        assert (tmp_path / "cli" / name).read_bytes() == (tmp_path / "api" / name).read_bytes(), name
+
+
 @pytest.mark.slow
 def test_demo_scores_match_odinseg_eval(tmp_path, checkpoint, capsys):
     out = tmp_path / "demo"

@@ -3,13 +3,17 @@
 Each subcommand is one module of this package (``odinseg.cli.<command>``, dashes as
 underscores) exposing ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``.
 Those modules keep their top-level imports light (argparse only) so that ``odinseg --help``
-stays fast; heavy imports happen inside ``run``.
+stays fast; heavy imports happen inside ``run``. A module may set ``FAST_EXIT = True`` when its
+``run`` leaves nothing behind when it returns (files written and closed, no child processes or
+threads): run as a program, such a command then ends the process at once instead of through
+the interpreter's teardown, which takes about 0.5 s of CPU once torch is imported.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from odinseg import __version__
@@ -36,16 +40,28 @@ def build_parser() -> argparse.ArgumentParser:
         module = importlib.import_module(module_name)
         command_parser = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(command_parser)
-        command_parser.set_defaults(_run=module.run)
+        command_parser.set_defaults(_run=module.run, _fast_exit=getattr(module, "FAST_EXIT", False))
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line ``argv`` (None: the process's own, ``sys.argv[1:]``); returns the
+    exit status. With ``argv`` None a ``FAST_EXIT`` command ends the process itself after
+    flushing stdout and stderr (callers passing a list, such as tests, always get a return)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 0
+    code = _run_command(args)
+    if argv is None and args._fast_exit:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
+
+
+def _run_command(args: argparse.Namespace) -> int:
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:

@@ -19,6 +19,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 HELP = "segment your own data: a capture (3D) or an image (2D)"
+# every output is written and closed when run returns: the process may end without teardown
+FAST_EXIT = True
 
 
 def add_model_arguments(parser: argparse.ArgumentParser) -> None:
