@@ -14,7 +14,7 @@ import pytest
 import torch
 from plyfile import PlyData
 
-from odinseg.geometry.boxes import box_corners, min_area_rectangle, oriented_box
+from odinseg.geometry.boxes import box_corners, min_area_rectangle, oriented_box, unique_rows
 from odinseg.inference.outputs import (
     PREDICTIONS_VERSION,
     OutputConfig,
@@ -103,6 +103,16 @@ def test_min_area_rectangle_beats_a_fine_yaw_search(seed):
     u = (xy - [cx, cy]) @ [math.cos(yaw), math.sin(yaw)]
     v = (xy - [cx, cy]) @ [-math.sin(yaw), math.cos(yaw)]
     assert np.abs(u).max() <= length / 2 + 1e-9 and np.abs(v).max() <= width / 2 + 1e-9
+
+
+def test_unique_rows_equals_numpy_unique():
+    """The hull's distinct points equal np.unique(axis=0)'s (values and order), on a 2 cm
+    lattice's many duplicates, negative coordinates, ties in x and the empty set."""
+    rng = np.random.default_rng(0)
+    lattice = np.round(rng.normal(0, 1, (20_000, 2)) / 0.02) * 0.02
+    for xy in (lattice, np.concatenate([lattice, -lattice[:500]]), rng.normal(0, 1, (300, 2)),
+               np.array([[1.0, 2.0], [1.0, 1.0], [1.0, 2.0]]), np.zeros((0, 2))):
+        np.testing.assert_array_equal(unique_rows(xy), np.unique(xy, axis=0))
 
 
 def test_degenerate_point_sets():

@@ -249,3 +249,14 @@ def test_cli_module_import_is_light_and_exports_are_lazy():
             "assert 'numpy' not in sys.modules, 'numpy imported'; "
             "assert callable(e.evaluate_instances) and 'numpy' in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_write_int_file_bytes_equal_one_formatted_line_per_value(tmp_path):
+    """Integer files (labels, GT ids) are one decimal integer and '\\n' per value, in order:
+    byte for byte the per-value formatting, for negative, large, unsigned and empty input."""
+    rng = np.random.default_rng(0)
+    cases = [rng.integers(-5, 40, 264_832), rng.integers(0, 2**40, 1000), np.array([7], dtype=np.uint16),
+             rng.integers(0, 2**31, (30, 4)).astype(np.int32), np.zeros(0, dtype=np.int64)]
+    for i, values in enumerate(cases):
+        path = write_int_file(tmp_path / f"{i}.txt", values)
+        assert path.read_bytes() == "".join(f"{int(v)}\n" for v in values.reshape(-1).tolist()).encode()

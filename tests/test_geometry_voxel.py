@@ -39,6 +39,29 @@ def test_voxelize_matches_dict_reference(size):
     assert index.tolist() == expected
 
 
+def test_voxelize_dense_table_equals_sorted_keys(monkeypatch):
+    """Dense clouds (a 480x640 depth map's points at 2 cm) rank their cells through the dense
+    table; the voxels and their order equal the sorted-key path's and the dict reference's."""
+    from odinseg.geometry import voxel
+
+    g = torch.Generator().manual_seed(3)
+    v, u = torch.meshgrid(torch.arange(480, dtype=torch.float64), torch.arange(640, dtype=torch.float64),
+                          indexing="ij")
+    z = 1.5 + 0.4 * torch.sin(u / 90) + 0.002 * torch.randn(480, 640, generator=g, dtype=torch.float64)
+    xyz = torch.stack([(u - 319.5) * z / 525, (v - 239.5) * z / 525, z], -1).reshape(-1, 3)
+    valid = torch.rand(xyz.shape[0], generator=g) > 0.15
+    keys = torch.round(xyz[valid] / 0.02)
+    cells = (keys.max(0).values - keys.min(0).values + 1).prod()
+    assert cells <= voxel.DENSE_CELLS_PER_POINT * int(valid.sum())  # this cloud takes the table
+    dense = voxelize(xyz, 0.02, valid)
+    monkeypatch.setattr(voxel, "DENSE_CELLS_PER_POINT", 0)
+    assert torch.equal(voxelize(xyz, 0.02, valid)[0], dense[0]) and voxelize(xyz, 0.02, valid)[1] == dense[1]
+    sparse = xyz[::97] * 3  # every cell ranked by the table, against the dict reference
+    monkeypatch.setattr(voxel, "DENSE_CELLS_PER_POINT", 10**9)
+    index, num = voxelize(sparse, 0.02)
+    assert (index.tolist(), num) == dict_voxelize(sparse, 0.02)
+
+
 def test_voxelize_halfway_keys_round_to_even():
     xyz = torch.tensor([[0.5, 0, 0], [1.5, 0, 0], [2.5, 0, 0], [-0.5, 0, 0]],
                        dtype=torch.float64)

@@ -73,8 +73,10 @@ def write_int_file(path: str | Path, values) -> Path:
         raw = np.full((len(values), 2), ord("\n"), dtype=np.uint8)  # [N, 2]: digit, newline
         raw[:, 0] = ord("0") + values
         path.write_bytes(raw.tobytes())
-    else:
-        path.write_text("".join(f"{int(v)}\n" for v in values.tolist()))
+    else:  # each distinct value formatted once (a label file repeats a few dozen values)
+        distinct, inverse = np.unique(values, return_inverse=True)
+        lines = np.array([f"{int(v)}\n".encode() for v in distinct.tolist()], dtype=object)
+        path.write_bytes(b"".join(lines[inverse.reshape(-1)].tolist()))
     return path
 
 

@@ -14,12 +14,23 @@ import math
 import numpy as np
 
 
+def unique_rows(xy: np.ndarray) -> np.ndarray:
+    """The distinct rows of xy [N,2] in ascending (x, y) order: ``np.unique(xy, axis=0)``'s
+    result, from one lexsort instead of its structured-array sort (several times faster)."""
+    if xy.shape[0] == 0:
+        return xy.copy()
+    ordered = xy[np.lexsort((xy[:, 1], xy[:, 0]))]
+    first = np.ones(ordered.shape[0], dtype=bool)
+    first[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)
+    return ordered[first]
+
+
 def convex_hull_2d(xy: np.ndarray) -> np.ndarray:
     """Convex hull of xy [N,2] (qhull, float64): [H,2] counter-clockwise vertices; for
     degenerate input the distinct point (H = 1) or the two ends of the segment (H = 2)."""
     from scipy.spatial import ConvexHull, QhullError
 
-    points = np.unique(np.asarray(xy, dtype=np.float64).reshape(-1, 2), axis=0)
+    points = unique_rows(np.asarray(xy, dtype=np.float64).reshape(-1, 2))
     if points.shape[0] <= 2:
         return points
     try:

@@ -13,6 +13,11 @@ __all__ = ["voxelize", "scatter_mean"]
 _MAX_LINEAR_KEY = 2**62
 # |xyz / voxel_size| must stay well inside float64's exact-integer range.
 _MAX_GRID_COORD = 2.0**52
+# When the keys' bounding box holds at most this many cells per point, occupied cells are
+# ranked by a dense table (a cumulative sum over the cells) instead of sorting the keys: the
+# same voxels in the same order, several times faster for dense clouds (a depth map's pixels
+# at 2 cm), with a table of 9 bytes per cell.
+DENSE_CELLS_PER_POINT = 4
 
 
 def voxelize(
@@ -57,6 +62,12 @@ def voxelize(
     if float(span[0]) * float(span[1]) * float(span[2]) < _MAX_LINEAR_KEY:
         shifted = keys - low
         linear = (shifted[:, 0] * span[1] + shifted[:, 1]) * span[2] + shifted[:, 2]  # [P]
+        cells = int(span.prod())
+        if cells <= DENSE_CELLS_PER_POINT * points.shape[0]:
+            occupied = torch.zeros(cells, dtype=torch.bool, device=xyz.device).index_fill_(0, linear, True)
+            rank = occupied.cumsum(0)  # [cells] 1 + the rank of each occupied cell
+            index[valid] = rank[linear] - 1
+            return index, int(rank[-1])
         unique, inverse = torch.unique(linear, sorted=True, return_inverse=True)
     else:
         unique, inverse = torch.unique(keys, dim=0, sorted=True, return_inverse=True)
