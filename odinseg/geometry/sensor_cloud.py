@@ -38,9 +38,10 @@ def _pixel_sums(xyz: torch.Tensor, valid: torch.Tensor, cam_to_world: torch.Tens
                 voxel_size: float) -> tuple[torch.Tensor, torch.Tensor]:
     """(per-voxel sums [N,10] of the valid pixels, the voxel of each valid pixel [P] int64).
     xyz [V,H,W,3] float64 world points, valid [V,H,W], cam_to_world [V,4,4] float64, rgb [V,3,H,W]."""
-    normals = pixel_normals(xyz, valid, cam_to_world)
-    colors = rgb.permute(0, 2, 3, 1).to(torch.float64)  # [V,H,W,3]
-    rows = torch.cat([xyz, colors, normals, torch.ones_like(xyz[..., :1])], -1)[valid]  # [P,10]
+    points = xyz[valid]  # [P,3]: the rows are built from the valid pixels only
+    colors = rgb.permute(0, 2, 3, 1)[valid].to(torch.float64)
+    normals = pixel_normals(xyz, valid, cam_to_world)[valid]
+    rows = torch.cat([points, colors, normals, torch.ones_like(points[:, :1])], 1)  # [P,10]
     index, num = voxelize(rows[:, :3], voxel_size)
     return rows.new_zeros(num, _SUM_COLUMNS).index_add_(0, index, rows), index
 
