@@ -22,8 +22,10 @@ modules imported before ``main``), reading, loading the model, preparation (re-c
 pass over the depth: sensor cloud, pixel -> point map, floor), targets (normals,
 superpoints), resizing the views, the model (minus the transfer and the decoding), the
 sensor-to-target transfer inside the model, postprocess (decoding, merging passes), writing
-the outputs; "other" is the rest (imports made inside ``run``, printing). Totals are the
-child's resource usage (``RUSAGE_CHILDREN``), wall from start to exit. With ``--against``
+the outputs, the exit (the interpreter's teardown, or its absence); "other" is the rest
+(printing, glue). Totals and peak memory are the child's own resource usage (``os.wait4``),
+wall from start to exit. The children read and write bytecode (``__pycache__``) as an
+installed package does, even where PYTHONDONTWRITEBYTECODE is set. With ``--against``
 each scene runs ours and theirs in turn (``--repeats`` times, the minimum CPU kept) and the
 outputs are compared: the same instances means the same labels, ScanNet mask files equal
 bit for bit, scores within 1e-5, and the same semantic labels.
@@ -294,8 +296,6 @@ def _compile(code_root: Path) -> None:
 def _run_segment(scene: Path, out: Path, code_root: Path, threads: int) -> dict:
     """One ``odinseg segment`` in a fresh process (the odinseg of ``code_root``): totals from
     the child's resource usage, stages from its report."""
-    import resource
-
     report = out.with_suffix(".timing.json")
     root = code_root.resolve()
     code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); sys.path.insert(0, {str(root)!r}); "
@@ -303,20 +303,23 @@ def _run_segment(scene: Path, out: Path, code_root: Path, threads: int) -> dict:
     argv = [str(scene), "--out", str(out), "--overwrite", str(report)]
     env = {**_bytecode_env(), "PYTHONPATH": str(root), "OMP_NUM_THREADS": str(threads),
            "MKL_NUM_THREADS": str(threads)}
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    start = time.perf_counter()
-    done = subprocess.run([sys.executable, "-W", "ignore", "-c", code, *argv], capture_output=True, text=True, env=env)
-    wall, end = time.perf_counter() - start, time.time()
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    if done.returncode:
-        raise SystemExit(f"segment {scene} with {root} failed: {(done.stderr.strip().splitlines() or ['?'])[-1]}")
+    log = out.with_suffix(".log")
+    with open(log, "w") as printed:
+        start = time.perf_counter()
+        child = subprocess.Popen([sys.executable, "-W", "ignore", "-c", code, *argv], stdout=printed,
+                                 stderr=subprocess.STDOUT, env=env)
+        _, status, usage = os.wait4(child.pid, 0)  # this child's own resource usage
+        wall, end = time.perf_counter() - start, time.time()
+    child.returncode = os.waitstatus_to_exitcode(status)  # reaped by wait4: Popen must not wait again
+    if child.returncode:
+        raise SystemExit(f"segment {scene} with {root} failed: {(log.read_text().strip().splitlines() or ['?'])[-1]}")
+    cpu = usage.ru_utime + usage.ru_stime
     timing = json.loads(report.read_text())
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     stages = {"start-up": timing["startup"], **timing["stages"]}
     stages["exit"] = [end - timing["end"][0], cpu - timing["end"][1]]  # interpreter teardown
     stages["other"] = [wall - sum(w for w, _ in stages.values()), cpu - sum(c for _, c in stages.values())]
-    return {"wall_s": wall, "cpu_s": cpu, "peak_mb": after.ru_maxrss / 1024, "stages": stages,
-            "not_timed": timing["not_timed"], "printed": done.stdout}
+    return {"wall_s": wall, "cpu_s": cpu, "peak_mb": usage.ru_maxrss / 1024, "stages": stages,
+            "not_timed": timing["not_timed"]}
 
 
 def _scannet_outputs(out: Path) -> dict:
@@ -387,7 +390,7 @@ def measure_segment(names: list[str], work: Path, against: Path | None, threads:
                 run = _run_segment(scene, work / f"{name}_{which}", root, threads)
                 if which not in runs or run["cpu_s"] < runs[which]["cpu_s"]:
                     runs[which] = run
-        row = {which: {k: v for k, v in run.items() if k != "printed"} for which, run in runs.items()}
+        row = dict(runs)
         predictions = json.loads((work / f"{name}_ours" / "predictions.json").read_text())
         row.update(views=predictions["num_views"], points=predictions["num_points"],
                    instances=len(predictions["instances"]))
@@ -400,17 +403,18 @@ def measure_segment(names: list[str], work: Path, against: Path | None, threads:
 def _print_segment(results: dict, against: str | None, threads: int) -> None:
     print(f"odinseg segment end to end, shipped model, {threads} torch thread(s), a fresh process per run; "
           f"CPU s (wall s), load average {os.getloadavg()[0]:.1f}")
-    header = f"{'scene':<8} {'views':>5} {'points':>7} {'inst':>4} | {'ours CPU':>8} {'(wall)':>7}"
+    header = f"{'scene':<8} {'views':>5} {'points':>7} {'inst':>4} | {'ours CPU':>8} {'(wall)':>7} {'peak MB':>7}"
     if against:
-        header += f" | {'against':>8} {'(wall)':>7} | {'CPU ratio':>9} {'wall ratio':>10} | instances"
+        header += f" | {'against':>8} {'(wall)':>7} {'peak MB':>7} | {'CPU ratio':>9} {'wall ratio':>10} | instances"
     print(header)
     for name, row in results.items():
         ours = row["ours"]
         line = (f"{name:<8} {row['views']:>5} {row['points']:>7} {row['instances']:>4} | {ours['cpu_s']:>8.2f} "
-                f"({ours['wall_s']:>5.1f})")
+                f"({ours['wall_s']:>5.1f}) {ours['peak_mb']:>7.0f}")
         if against:
             theirs = row["against"]
-            line += (f" | {theirs['cpu_s']:>8.2f} ({theirs['wall_s']:>5.1f}) | {ours['cpu_s'] / theirs['cpu_s']:>9.2f} "
+            line += (f" | {theirs['cpu_s']:>8.2f} ({theirs['wall_s']:>5.1f}) {theirs['peak_mb']:>7.0f} | "
+                     f"{ours['cpu_s'] / theirs['cpu_s']:>9.2f} "
                      f"{ours['wall_s'] / theirs['wall_s']:>10.2f} | {row['same']}")
         print(line)
     for name, row in results.items():
