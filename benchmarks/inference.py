@@ -15,8 +15,8 @@ shipped model, a fresh process per run as a user would start it, on the real fra
 test suite (``tests/fixtures/captures``: the five 640x480 Redwood / ICL-NUIM frames, one TUM
 RGB-D Kinect frame, one SUN RGB-D frame; sensor-cloud targets) and on a 25-view 240x320
 synthetic room (``odinseg synth --seed 0``, its mesh vertices as targets, written once into
-``--work``). The child wraps the pipeline's functions (``STAGES``, names every version since
-the streaming work has) with timers and reports each stage's own wall and CPU time (a nested
+``--work``). The child wraps the pipeline's functions (``STAGES``; a name a version lacks is
+reported as not timed) with timers and reports each stage's own wall and CPU time (a nested
 stage's time is taken out of its parent's): start-up (the interpreter, torch and the odinseg
 modules imported before ``main``), reading, loading the model, preparation (re-centring, the
 pass over the depth: sensor cloud, pixel -> point map, floor), targets (normals,
@@ -63,7 +63,8 @@ randomly initialised ``odin_tiny`` (weights change neither memory nor time).
   baseline V.
 
 Cost: a few minutes per stream on two cores (measured figures and load:
-docs/outputs.md#long-scans-and-streaming).
+docs/outputs.md#long-scans-and-streaming); the segment part about 2 minutes of CPU for the
+four scenes with ``--against`` (docs/performance.md#odinseg-segment-end-to-end).
 """
 
 from __future__ import annotations
