@@ -2,6 +2,8 @@
 
     python benchmarks/model.py [--presets odin_tiny,odin_r50] [--views 5,25,90]
                                [--r50-views 5,25] [--height 240 --width 320] [--json OUT]
+    python benchmarks/model.py --backbone-ratio [--preset odin_r50] [--ratio-views 25]
+                               [--against DIR] [--rounds 2] [--json OUT]
 
 For each preset (random weights, eval mode, no_grad, ``--threads`` torch threads) and each
 view count V: one posed RGB-D sequence of V views at H x W of a 6 x 5 x 3 m box room
@@ -15,6 +17,14 @@ time is reported. Peak memory (the first forward of a process) = peak RSS minus 
 it (VmHWM, reset through /proc/self/clear_refs; Linux only, else null). Parameter counts
 per component are listed for odin_tiny, odin_r50 and odin_swin_b. On shared cores use
 ``--threads 1``: a second thread waiting for a busy core makes small ops many times slower.
+
+``--backbone-ratio``: the model against its own backbone, in one fresh process per code
+checkout (this one, then ``--against DIR``, e.g. a worktree of the commit before a change:
+``git worktree add /tmp/base HEAD~1``), one thread: the backbone alone (``model.backbone``
+on the normalised images), the 3D forward and the 2D forward of the same V views (default 25
+at 240x320, random weights), ``--rounds`` interleaved rounds after a 2-view warm-up, minimum
+process CPU time of each (steadier than wall time on shared cores; wall time is reported
+too). Prints forward / backbone for each checkout and ours against DIR's.
 """
 
 from __future__ import annotations
@@ -89,6 +99,83 @@ def _run(job: dict) -> dict:
         return pool.apply(_forward_job, (job,))
 
 
+def _ratio_job(preset: str, views: int, height: int, width: int, rounds: int) -> dict:
+    """Backbone alone, 3D and 2D forward of one model on the same views, interleaved; the
+    minimum process CPU and wall seconds of each over ``rounds``."""
+    import time
+
+    import torch
+
+    torch.set_num_threads(1)
+    from odinseg.model.odin import ODIN
+
+    torch.manual_seed(0)
+    model = ODIN(_config(preset)).eval()
+    runs = {"backbone": lambda b: model.backbone(model._normalise(b.rgb)[0]),
+            "3d": lambda b: model(b, mode="3d"), "2d": lambda b: model(b, mode="2d")}
+    cpu: dict[str, list[float]] = {name: [] for name in runs}
+    wall: dict[str, list[float]] = {name: [] for name in runs}
+    with torch.no_grad():
+        warm = _batch(2, height, width, seed=1)
+        for run in runs.values():
+            run(warm)
+        batch = _batch(views, height, width)
+        for _ in range(rounds):
+            for name, run in runs.items():
+                start_cpu, start_wall = time.process_time(), time.perf_counter()
+                run(batch)
+                cpu[name].append(time.process_time() - start_cpu)
+                wall[name].append(time.perf_counter() - start_wall)
+    return {"cpu_s": {k: min(v) for k, v in cpu.items()}, "wall_s": {k: min(v) for k, v in wall.items()},
+            "all_cpu_s": cpu, "torch": torch.__version__}
+
+
+def _ratio_child(code_root: Path, preset: str, views: int, height: int, width: int, rounds: int) -> dict:
+    """``_ratio_job`` in a fresh process that imports odinseg from ``code_root``."""
+    import subprocess
+
+    code = ("import importlib.util, json, sys; "
+            f"sys.path.insert(0, {str(code_root)!r}); "
+            f"spec = importlib.util.spec_from_file_location('odinseg_bench_model', {str(Path(__file__).resolve())!r}); "
+            "bench = importlib.util.module_from_spec(spec); spec.loader.exec_module(bench); "
+            f"print(json.dumps(bench._ratio_job({preset!r}, {views}, {height}, {width}, {rounds})))")
+    env = {**os.environ, "PYTHONPATH": str(code_root), "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    if done.returncode:
+        raise SystemExit(f"benchmark child ({code_root}) failed: {done.stderr.strip().splitlines()[-1]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def backbone_ratio(args: argparse.Namespace) -> dict:
+    """Forward against backbone for this checkout and, with ``--against``, another one."""
+    roots = {"ours": _HERE.parent}
+    if args.against:
+        roots[f"against {args.against}"] = Path(args.against).resolve()
+    load_start = os.getloadavg()
+    rows = {name: _ratio_child(root, args.preset, args.ratio_views, args.height, args.width, args.rounds)
+            for name, root in roots.items()}
+    load_end = os.getloadavg()
+    print(f"{args.preset}, {args.ratio_views} views at {args.height}x{args.width}, 1 thread, minimum process CPU "
+          f"seconds of {args.rounds} rounds (wall in brackets); load average {load_start[0]:.1f} -> {load_end[0]:.1f}")
+    print(f"{'code':32s} {'backbone':>14s} {'3D forward':>14s} {'3D/backbone':>12s} {'2D forward':>14s} "
+          f"{'2D/backbone':>12s}")
+    for name, row in rows.items():
+        cpu, wall = row["cpu_s"], row["wall_s"]
+        row["ratio_3d"], row["ratio_2d"] = cpu["3d"] / cpu["backbone"], cpu["2d"] / cpu["backbone"]
+        print(f"{name:32s} {cpu['backbone']:6.2f} ({wall['backbone']:5.1f}) {cpu['3d']:6.2f} ({wall['3d']:5.1f}) "
+              f"{row['ratio_3d']:11.2f}x {cpu['2d']:6.2f} ({wall['2d']:5.1f}) {row['ratio_2d']:11.2f}x")
+    print("goal: 3D forward <= 3x its backbone")
+    if args.against:
+        ours, base = rows["ours"]["cpu_s"], rows[f"against {args.against}"]["cpu_s"]
+        print(f"ours against {args.against}: backbone x{base['backbone'] / ours['backbone']:.2f}, "
+              f"3D forward x{base['3d'] / ours['3d']:.2f}, 2D forward x{base['2d'] / ours['2d']:.2f} faster; "
+              f"our 3D forward / their backbone {ours['3d'] / base['backbone']:.2f}x")
+    return {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "threads": 1,
+                        "load_average": load_start, "load_average_end": load_end},
+            "preset": args.preset, "views": args.ratio_views, "input": {"height": args.height, "width": args.width},
+            "rounds": args.rounds, "runs": rows}
+
+
 def parameter_counts(preset: str) -> dict[str, int]:
     import torch
 
@@ -113,8 +200,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=1, help="extra 3D/2D forward pairs per process; "
                         "the minimum time over both processes is reported (the cores are shared)")
     parser.add_argument("--json", default=None, help="write the results here")
+    parser.add_argument("--backbone-ratio", action="store_true",
+                        help="only time the forward against the backbone alone (see the module docstring)")
+    parser.add_argument("--preset", default="odin_r50", help="the --backbone-ratio model")
+    parser.add_argument("--ratio-views", type=int, default=25, help="views of the --backbone-ratio run")
+    parser.add_argument("--against", default=None, metavar="DIR",
+                        help="--backbone-ratio: also time the odinseg package of DIR (a checkout of an earlier commit)")
     args = parser.parse_args(argv)
     sys.path.insert(0, str(_HERE.parent))
+    if args.backbone_ratio:
+        results = backbone_ratio(args)
+        if args.json:
+            Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+            print(f"wrote {args.json}")
+        return 0
 
     results: dict = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "threads": args.threads,

@@ -42,6 +42,12 @@ def apply_stage_hook(stage_hook: StageHook, name: str, feat: torch.Tensor) -> to
     return out
 
 
+# The one place that picks the convolutions' layout: channels-last (NHWC) input runs oneDNN's
+# fast CPU kernels (R50 at 25 x 240x320, one thread: 1.25x); the same sums up to float32
+# round-off. The features come out channels-last too.
+CHANNELS_LAST = True
+
+
 class FrozenBatchNorm2d(nn.Module):
     """BatchNorm2d with fixed statistics and affine parameters (buffers, not parameters).
 
@@ -62,7 +68,8 @@ class FrozenBatchNorm2d(nn.Module):
         """x: [B,C,H,W] -> [B,C,H,W]"""
         scale = self.weight * (self.running_var + self.eps).rsqrt()
         shift = self.bias - self.running_mean * scale
-        return x * scale.view(1, -1, 1, 1).to(x.dtype) + shift.view(1, -1, 1, 1).to(x.dtype)
+        # one pass over x (x * scale + shift); keeps x's memory format
+        return torch.addcmul(shift.view(1, -1, 1, 1).to(x.dtype), x, scale.view(1, -1, 1, 1).to(x.dtype))
 
     def extra_repr(self) -> str:
         return f"{self.num_features}, eps={self.eps}"
@@ -188,6 +195,8 @@ class ResNet(nn.Module):
         self, x: torch.Tensor, stage_hook: StageHook | None = None
     ) -> dict[str, torch.Tensor]:
         check_images(x)
+        if CHANNELS_LAST:
+            x = x.contiguous(memory_format=torch.channels_last)
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         features: dict[str, torch.Tensor] = {}
         for name, stage in zip(("res2", "res3", "res4", "res5"), self.stage_modules()):
