@@ -3,7 +3,7 @@
     python benchmarks/model.py [--presets odin_tiny,odin_r50] [--views 5,25,90]
                                [--r50-views 5,25] [--height 240 --width 320] [--json OUT]
     python benchmarks/model.py --backbone-ratio [--preset odin_r50] [--ratio-views 25]
-                               [--against DIR] [--rounds 2] [--json OUT]
+                               [--against DIR] [--bf16] [--rounds 2] [--json OUT]
 
 For each preset (random weights, eval mode, no_grad, ``--threads`` torch threads) and each
 view count V: one posed RGB-D sequence of V views at H x W of a 6 x 5 x 3 m box room
@@ -24,7 +24,9 @@ checkout (this one, then ``--against DIR``, e.g. a worktree of the commit before
 on the normalised images), the 3D forward and the 2D forward of the same V views (default 25
 at 240x320, random weights), ``--rounds`` interleaved rounds after a 2-view warm-up, minimum
 process CPU time of each (steadier than wall time on shared cores; wall time is reported
-too). Prints forward / backbone for each checkout and ours against DIR's.
+too). Prints forward / backbone for each checkout and ours against DIR's. ``--bf16`` adds our
+3D forward under ``torch.autocast("cpu", dtype=torch.bfloat16)`` (the pixel decoder stays
+fp32), with how far its final logits are from fp32's: a measurement, not a default.
 """
 
 from __future__ import annotations
@@ -99,9 +101,10 @@ def _run(job: dict) -> dict:
         return pool.apply(_forward_job, (job,))
 
 
-def _ratio_job(preset: str, views: int, height: int, width: int, rounds: int) -> dict:
+def _ratio_job(preset: str, views: int, height: int, width: int, rounds: int, bf16: bool = False) -> dict:
     """Backbone alone, 3D and 2D forward of one model on the same views, interleaved; the
-    minimum process CPU and wall seconds of each over ``rounds``."""
+    minimum process CPU and wall seconds of each over ``rounds``. ``bf16``: also the 3D
+    forward under CPU autocast to bfloat16, and how far its final outputs are from fp32's."""
     import time
 
     import torch
@@ -113,6 +116,12 @@ def _ratio_job(preset: str, views: int, height: int, width: int, rounds: int) ->
     model = ODIN(_config(preset)).eval()
     runs = {"backbone": lambda b: model.backbone(model._normalise(b.rgb)[0]),
             "3d": lambda b: model(b, mode="3d"), "2d": lambda b: model(b, mode="2d")}
+    if bf16:
+        def bf16_forward(b):
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                return model(b, mode="3d")
+
+        runs["3d bf16"] = bf16_forward
     cpu: dict[str, list[float]] = {name: [] for name in runs}
     wall: dict[str, list[float]] = {name: [] for name in runs}
     with torch.no_grad():
@@ -126,11 +135,23 @@ def _ratio_job(preset: str, views: int, height: int, width: int, rounds: int) ->
                 run(batch)
                 cpu[name].append(time.process_time() - start_cpu)
                 wall[name].append(time.perf_counter() - start_wall)
+        deviation = None
+        if bf16:
+            exact, low = runs["3d"](batch), runs["3d bf16"](batch)
+            masks, masks_bf16 = exact.mask_logits[0][-1], low.mask_logits[0][-1].float()
+            deviation = {
+                "class_logits_max_abs": float((low.class_logits[-1].float() - exact.class_logits[-1]).abs().max()),
+                "class_logits_max": float(exact.class_logits[-1].abs().max()),
+                "mask_logits_max_abs": float((masks_bf16 - masks).abs().max()),
+                "mask_logits_max": float(masks.abs().max()),
+                "mask_sign_flips": float(((masks_bf16 > 0) != (masks > 0)).float().mean()),
+            }
     return {"cpu_s": {k: min(v) for k, v in cpu.items()}, "wall_s": {k: min(v) for k, v in wall.items()},
-            "all_cpu_s": cpu, "torch": torch.__version__}
+            "all_cpu_s": cpu, "torch": torch.__version__, "bf16_deviation": deviation}
 
 
-def _ratio_child(code_root: Path, preset: str, views: int, height: int, width: int, rounds: int) -> dict:
+def _ratio_child(code_root: Path, preset: str, views: int, height: int, width: int, rounds: int,
+                 bf16: bool = False) -> dict:
     """``_ratio_job`` in a fresh process that imports odinseg from ``code_root``."""
     import subprocess
 
@@ -138,7 +159,7 @@ def _ratio_child(code_root: Path, preset: str, views: int, height: int, width: i
             f"sys.path.insert(0, {str(code_root)!r}); "
             f"spec = importlib.util.spec_from_file_location('odinseg_bench_model', {str(Path(__file__).resolve())!r}); "
             "bench = importlib.util.module_from_spec(spec); spec.loader.exec_module(bench); "
-            f"print(json.dumps(bench._ratio_job({preset!r}, {views}, {height}, {width}, {rounds})))")
+            f"print(json.dumps(bench._ratio_job({preset!r}, {views}, {height}, {width}, {rounds}, {bf16})))")
     env = {**os.environ, "PYTHONPATH": str(code_root), "OMP_NUM_THREADS": "1"}
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     if done.returncode:
@@ -152,7 +173,8 @@ def backbone_ratio(args: argparse.Namespace) -> dict:
     if args.against:
         roots[f"against {args.against}"] = Path(args.against).resolve()
     load_start = os.getloadavg()
-    rows = {name: _ratio_child(root, args.preset, args.ratio_views, args.height, args.width, args.rounds)
+    rows = {name: _ratio_child(root, args.preset, args.ratio_views, args.height, args.width, args.rounds,
+                               args.bf16 and name == "ours")
             for name, root in roots.items()}
     load_end = os.getloadavg()
     print(f"{args.preset}, {args.ratio_views} views at {args.height}x{args.width}, 1 thread, minimum process CPU "
@@ -165,6 +187,14 @@ def backbone_ratio(args: argparse.Namespace) -> dict:
         print(f"{name:32s} {cpu['backbone']:6.2f} ({wall['backbone']:5.1f}) {cpu['3d']:6.2f} ({wall['3d']:5.1f}) "
               f"{row['ratio_3d']:11.2f}x {cpu['2d']:6.2f} ({wall['2d']:5.1f}) {row['ratio_2d']:11.2f}x")
     print("goal: 3D forward <= 3x its backbone")
+    deviation = rows["ours"]["bf16_deviation"]
+    if deviation:
+        cpu = rows["ours"]["cpu_s"]
+        print(f"ours, 3D forward under CPU autocast bf16 (not a default; it changes results): "
+              f"{cpu['3d bf16']:.2f} s, {cpu['3d bf16'] / cpu['backbone']:.2f}x the fp32 backbone; final class "
+              f"logits off by up to {deviation['class_logits_max_abs']:.3f} (largest {deviation['class_logits_max']:.2f}), "
+              f"mask logits by {deviation['mask_logits_max_abs']:.3f} (largest {deviation['mask_logits_max']:.2f}), "
+              f"{100 * deviation['mask_sign_flips']:.2f}% of mask signs flipped")
     if args.against:
         ours, base = rows["ours"]["cpu_s"], rows[f"against {args.against}"]["cpu_s"]
         print(f"ours against {args.against}: backbone x{base['backbone'] / ours['backbone']:.2f}, "
@@ -206,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ratio-views", type=int, default=25, help="views of the --backbone-ratio run")
     parser.add_argument("--against", default=None, metavar="DIR",
                         help="--backbone-ratio: also time the odinseg package of DIR (a checkout of an earlier commit)")
+    parser.add_argument("--bf16", action="store_true",
+                        help="--backbone-ratio: also time our 3D forward under CPU autocast to bfloat16")
     args = parser.parse_args(argv)
     sys.path.insert(0, str(_HERE.parent))
     if args.backbone_ratio:
