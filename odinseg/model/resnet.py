@@ -42,9 +42,10 @@ def apply_stage_hook(stage_hook: StageHook, name: str, feat: torch.Tensor) -> to
     return out
 
 
-# The one place that picks the convolutions' layout: channels-last (NHWC) input runs oneDNN's
-# fast CPU kernels (R50 at 25 x 240x320, one thread: 1.25x); the same sums up to float32
-# round-off. The features come out channels-last too.
+# The one place that picks the convolutions' layout: without gradients (inference), channels-last
+# (NHWC) input runs oneDNN's fast CPU kernels (R50 at 25 x 240x320, one thread: 1.25x), the same
+# sums up to float32 round-off, and the features come out channels-last too. Training keeps NCHW
+# (its backward in NHWC is unmeasured).
 CHANNELS_LAST = True
 
 
@@ -195,7 +196,7 @@ class ResNet(nn.Module):
         self, x: torch.Tensor, stage_hook: StageHook | None = None
     ) -> dict[str, torch.Tensor]:
         check_images(x)
-        if CHANNELS_LAST:
+        if CHANNELS_LAST and not torch.is_grad_enabled():
             x = x.contiguous(memory_format=torch.channels_last)
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         features: dict[str, torch.Tensor] = {}
