@@ -31,7 +31,8 @@ outputs are compared: the same instances means the same labels, ScanNet mask fil
 bit for bit, scores within 1e-5, and the same semantic labels.
 
 **r50** (``--parts r50``): ODIN-R50's forward over 25 views at 240x320 against its backbone,
-measured by ``benchmarks/model.py`` (called as a subprocess; this file only prints its row).
+measured by ``benchmarks/model.py --backbone-ratio`` (a subprocess; with ``--against`` it runs the
+other code root in its own process too); this file prints its rows.
 
 **stream** (``--parts stream``): frames of an analytic box room, depth by exact ray casting,
 random colours.
@@ -437,50 +438,32 @@ def _print_segment(results: dict, against: str | None, threads: int) -> None:
 # ---------------------------------------------------------------------------- R50 against its backbone
 
 
-def measure_r50(threads: int, against: Path | None) -> dict:
-    """ODIN-R50 over 25 views at 240x320 against its backbone, from ``benchmarks/model.py``
-    (its ``--backbone`` row, added with issue 27; absent in older versions of that file, which
-    then report the forward only). Each code root's own model.py runs in its own process."""
-    rows = {}
-    for which, root in {"ours": Path(__file__).resolve().parents[1], **({"against": against} if against else {})}.items():
-        script = Path(root) / "benchmarks" / "model.py"
-        out = Path(os.environ.get("TMPDIR", "/tmp")) / f"odinseg_r50_{which}_{os.getpid()}.json"
-        options = ["--presets", "odin_r50", "--r50-views", "25", "--threads", str(threads), "--json", str(out)]
-        helped = subprocess.run([sys.executable, str(script), "--help"], capture_output=True, text=True,
-                                env={**os.environ, "PYTHONPATH": str(root)}).stdout
-        if "--backbone" in helped:
-            options.append("--backbone")
-        done = subprocess.run([sys.executable, str(script), *options], capture_output=True, text=True,
-                              env={**os.environ, "PYTHONPATH": str(root)})
-        if done.returncode:
-            rows[which] = {"error": (done.stderr.strip().splitlines() or ["?"])[-1]}
-            continue
-        rows[which] = json.loads(out.read_text())
-        out.unlink()
-    return rows
+def measure_r50(against: Path | None) -> dict:
+    """ODIN-R50 over 25 views at 240x320 against its backbone: ``benchmarks/model.py
+    --backbone-ratio`` (each code root in its own process, one thread), its report as returned."""
+    out = Path(os.environ.get("TMPDIR", "/tmp")) / f"odinseg_r50_{os.getpid()}.json"
+    command = [sys.executable, str(Path(__file__).with_name("model.py")), "--backbone-ratio", "--preset", "odin_r50",
+               "--ratio-views", "25", "--height", "240", "--width", "320", "--json", str(out)]
+    if against:
+        command += ["--against", str(against)]
+    done = subprocess.run(command, capture_output=True, text=True)
+    if done.returncode:
+        return {"error": (done.stderr.strip().splitlines() or ["?"])[-1]}
+    report = json.loads(out.read_text())
+    out.unlink()
+    return report
 
 
-def _r50_fields(report: dict) -> tuple[float | None, float | None]:
-    """(3D forward s, backbone s) of the 25-view odin_r50 rows of a benchmarks/model.py report
-    (``runs`` rows of mode ``3d`` and ``backbone``; None where absent)."""
-    seconds = {row["mode"]: row["seconds"] for row in report.get("runs", [])
-               if row.get("preset") == "odin_r50" and row.get("views") == 25}
-    return seconds.get("3d"), seconds.get("backbone")
-
-
-def _print_r50(rows: dict) -> None:
-    print("ODIN-R50, 25 views at 240x320, forward against its backbone (benchmarks/model.py):")
-    for which, report in rows.items():
-        if "error" in report:
-            print(f"  {which}: benchmarks/model.py failed: {report['error']}")
-            continue
-        forward, backbone = _r50_fields(report)
-        if forward is None:
-            print(f"  {which}: no 25-view odin_r50 row in benchmarks/model.py's report")
-        elif backbone is None:
-            print(f"  {which}: forward {forward:.2f} s; backbone: not measured by this benchmarks/model.py")
-        else:
-            print(f"  {which}: forward {forward:.2f} s, backbone {backbone:.2f} s, x{forward / backbone:.2f}")
+def _print_r50(report: dict) -> None:
+    print("ODIN-R50, 25 views at 240x320, forward against its backbone (benchmarks/model.py --backbone-ratio; "
+          "process CPU seconds, one thread):")
+    if "error" in report:
+        print(f"  benchmarks/model.py failed: {report['error']}")
+        return
+    for which, row in report["runs"].items():
+        cpu = row["cpu_s"]
+        print(f"  {which}: backbone {cpu['backbone']:.2f} s, 3D forward {cpu['3d']:.2f} s (x{row['ratio_3d']:.2f}), "
+              f"2D forward {cpu['2d']:.2f} s (x{row['ratio_2d']:.2f}); goal x3")
 
 
 def _print_stream(title: str, rows: list[dict], one_pass: dict) -> None:
@@ -565,7 +548,7 @@ def main() -> None:
         report["segment_load_average"] = os.getloadavg()[0]
         _print_segment(report["segment"], args.against, args.segment_threads)
     if "r50" in args.parts:
-        report["r50"] = measure_r50(args.segment_threads, against)
+        report["r50"] = measure_r50(against)
         _print_r50(report["r50"])
     if "stream" in args.parts:
         os.environ["ODINSEG_BENCH_THREADS"] = str(args.threads)
