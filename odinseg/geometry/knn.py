@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import importlib.util
 import operator
 import weakref
 from collections.abc import Iterator
@@ -59,7 +60,7 @@ from odinseg.errors import InputError
 
 __all__ = ["knn", "knn_named", "knn_brute_force", "choose_backend", "fast_knn", "KNN_BACKENDS"]
 
-KNN_BACKENDS = ("auto", "grid", "kdtree", "chunked", "brute", "kdtree_fast")
+KNN_BACKENDS = ("auto", "numba", "grid", "kdtree", "chunked", "brute", "kdtree_fast")
 # Default size of one distance block of the chunked backend.
 DEFAULT_CHUNK_BYTES = {"cpu": 128 * 2**20, "cuda": 1024 * 2**20}
 # Queries per exactness pass: bounds the candidate temporaries to O(block * k).
@@ -104,16 +105,27 @@ def fast_knn(enabled: bool = True) -> Iterator[None]:
         _FAST.reset(token)
 
 
+def numba_available() -> bool:
+    """Whether the optional numba package (``pip install 'odinseg[fast]'``) is installed."""
+    return importlib.util.find_spec("numba") is not None
+
+
 def choose_backend(device: torch.device, backend: str = "auto") -> str:
-    """The backend that ``knn`` uses for tensors on ``device`` ("auto": grid on CPU,
-    kdtree_fast on CPU inside ``fast_knn()``, chunked elsewhere)."""
+    """The backend that ``knn`` uses for tensors on ``device`` ("auto": numba on CPU when
+    numba is installed, else grid; kdtree_fast on CPU inside ``fast_knn()``; chunked
+    elsewhere)."""
     if backend not in KNN_BACKENDS:
         raise InputError(f"backend: expected one of {KNN_BACKENDS}, got {backend!r}")
+    if backend == "numba" and not numba_available():
+        raise InputError("backend: 'numba' needs the numba package "
+                         "(pip install 'odinseg[fast]'); 'auto' picks what is installed")
     if backend != "auto":
         return backend
     if torch.device(device).type != "cpu":
         return "chunked"
-    return "grid" if _FAST.get() is None else "kdtree_fast"
+    if _FAST.get() is not None:
+        return "kdtree_fast"
+    return "numba" if numba_available() else "grid"
 
 
 def _knn_kdtree_fast(query: torch.Tensor, reference: torch.Tensor, k: int,
@@ -505,13 +517,13 @@ def knn_named(
         if name == "kdtree_fast":
             return _knn_kdtree_fast(query, reference, k, q_offsets, r_offsets, dtype,
                                     _FAST.get() or _TreeCache())
-        if name == "grid" and device.type == "cpu":
-            return _knn_grid(query, reference, k, q_offsets, r_offsets, dtype)
+        if name in ("grid", "numba") and device.type == "cpu":
+            return _knn_cells(query, reference, k, q_offsets, r_offsets, dtype, name)
         query_scene = _scene_of_rows(q_offsets)
         if name == "brute":
             return knn_brute_force(query, reference, k, query_scene,
                                    _scene_of_rows(r_offsets), dtype)
-        if name in ("kdtree", "grid"):  # grid off the CPU: the kdtree path
+        if name in ("kdtree", "grid", "numba"):  # cell searches off the CPU: the kdtree path
             searcher = _KDTreeSearcher(reference, r_offsets, workers=torch.get_num_threads())
         else:
             budget = chunk_bytes or DEFAULT_CHUNK_BYTES.get(device.type,
@@ -521,18 +533,23 @@ def knn_named(
         return _exact_from_candidates(request, searcher)
 
 
-def _knn_grid(query: torch.Tensor, reference: torch.Tensor, k: int, q_offsets: torch.Tensor,
-              r_offsets: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    """The "grid" backend (``knn_grid``): the hashed block search, then the kdtree path for
-    the queries it could not prove. CPU tensors; same result rule as every backend."""
+def _knn_cells(query: torch.Tensor, reference: torch.Tensor, k: int, q_offsets: torch.Tensor,
+               r_offsets: torch.Tensor, dtype: torch.dtype, name: str
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The cell searches: "grid" (``knn_grid``, numpy) or "numba" (``knn_numba``, compiled),
+    then the kdtree path for the queries they could not prove. CPU tensors; same result rule
+    as every backend."""
     import numpy as np
 
-    from odinseg.geometry.knn_grid import grid_knn
+    if name == "numba":
+        from odinseg.geometry.knn_numba import numba_knn as cell_knn
+    else:
+        from odinseg.geometry.knn_grid import grid_knn as cell_knn
 
     q = query.detach().to("cpu", torch.float64).numpy()
     r = q if reference is query else reference.detach().to("cpu", torch.float64).numpy()
     with np.errstate(over="ignore", invalid="ignore"):
-        keys, rows, left = grid_knn(q, r, k, q_offsets.tolist(), r_offsets.tolist())
+        keys, rows, left = cell_knn(q, r, k, q_offsets.tolist(), r_offsets.tolist())
     distances = torch.from_numpy(np.sqrt(keys)).to(dtype)
     indices = torch.from_numpy(rows)
     if left.size:

@@ -1,0 +1,416 @@
+"""Exact kNN by a lattice (cell) search in compiled loops (numba): the ``"numba"`` backend of
+``odinseg.geometry.knn``, the CPU default when numba is installed (``pip install
+'odinseg[fast]'``). It keeps the result rule of that module's docstring bit for bit: the key
+is ``dx*dx + dy*dy + dz*dz`` in float64 with d = reference - query, evaluated in that order
+(numba compiles without fast-math, so no reassociation or fused multiply-add), and ties are
+ordered by ascending row.
+
+Layout (one scene at a time, own origin ``low`` = the minimum corner of its queries and
+references, own cell side h). Point p lies in cell ``floor((p - low) / h)`` per axis. Cells
+are numbered in order of first appearance through an open-addressing hash table of their
+linear keys, and the references are bucketed by a counting sort on that number, so the rows
+of one cell are one contiguous run, ascending (voxel centres arrive in key order, so the
+runs of neighbouring cells mostly lie close in memory). Only occupied cells take memory:
+O(N) for any extent.
+
+Search. Queries are grouped by cell the same way; each group reads the 3x3x3 cells around its
+cell once, and each of its queries keeps a k-best list ordered by (key, row) while it scans
+them. A query is proven when its k-th key is below the squared distance from the query to the
+outside of the cells read so far (a rounding margin included, as in ``knn_grid``), or when
+they hold its whole scene; otherwise it reads the next ring of cells (5^3, 7^3, 9^3 blocks).
+Queries still unproven after ``MAX_RING`` (isolated points, very uneven density) are
+returned as ``left`` for the caller's kdtree path, so the result is exact for every input.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from odinseg.geometry.knn_grid import cell_size
+
+__all__ = ["numba_knn"]
+
+_EPS = float(np.finfo(np.float64).eps)
+_SLACK = 1e-12
+MAX_RING = 4  # the largest block read is (2 * MAX_RING + 1)^3 cells
+# Cell side: this multiple of ``knn_grid.cell_size`` (about 2.3 points a cell for k = 8), so
+# a cell of a voxelised surface holds about 9 points. Fewer, fuller cells are faster here:
+# the cells beyond the k-th key are skipped whole, and lookups are per cell (measured at the
+# model's voxel levels: 1.5x to 3x the density side within 10 % of the fastest).
+SIDE_FACTOR = 2.0
+# A dense key table (8 bytes a cell) up to this many cells per point plus TABLE_CELLS;
+# larger grids hash their occupied cells (O(N) memory, slower lookups).
+TABLE_CELLS_PER_POINT = 8
+TABLE_CELLS = 1 << 21
+_NONE = np.iinfo(np.int64).max  # row of an empty k-best slot (after every real row)
+
+
+def _compile(function=None, **options):
+    """njit with an on-disk cache; without a writable cache location (a read-only install,
+    no home folder) numba refuses ``cache=True``, and the kernel is compiled each process."""
+    if function is None:
+        return lambda f: _compile(f, **options)
+    try:
+        return numba.njit(cache=True, nogil=True, **options)(function)
+    except RuntimeError:
+        return numba.njit(nogil=True, **options)(function)
+
+
+@_compile(inline="always")
+def _hash_slot(key, mask):
+    """Slot of an int64 cell key in a table of mask + 1 (a power of two) slots."""
+    mixed = key * -7046029254386353131  # multiply-xorshift mixing (int64 products wrap)
+    mixed ^= mixed >> 32
+    mixed *= -4658895280553007687
+    mixed ^= mixed >> 29
+    return mixed & mask
+
+
+@_compile
+def _bucket(cx, cy, cz, dims_y, dims_z):
+    """Number the cells [n] of integer coordinates cx/cy/cz by first appearance.
+
+    Returns (table_keys [T], table_cells [T]: the hash table, -1 = empty slot; starts [C+1]:
+    cell c's rows are order[starts[c]:starts[c + 1]]; order [n]: rows by cell, ascending within
+    a cell; cell_of [n]: the cell of each row)."""
+    n = cx.shape[0]
+    size = 16
+    while size < 2 * n:
+        size *= 2
+    mask = size - 1
+    table_keys = np.full(size, -1, np.int64)
+    table_cells = np.empty(size, np.int64)
+    cell_of = np.empty(n, np.int64)
+    counts = np.zeros(n + 1, np.int64)
+    cells = 0
+    for i in range(n):
+        key = (cx[i] * dims_y + cy[i]) * dims_z + cz[i]
+        slot = _hash_slot(key, mask)
+        while table_keys[slot] != -1 and table_keys[slot] != key:
+            slot = (slot + 1) & mask
+        if table_keys[slot] == -1:
+            table_keys[slot] = key
+            table_cells[slot] = cells
+            cells += 1
+        cell = table_cells[slot]
+        cell_of[i] = cell
+        counts[cell + 1] += 1
+    starts = np.cumsum(counts[:cells + 1])
+    fill = starts[:cells].copy()
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        cell = cell_of[i]
+        order[fill[cell]] = i
+        fill[cell] += 1
+    return table_keys, table_cells, starts, order, cell_of
+
+
+@_compile(inline="always")
+def _find(table_keys, table_cells, key):
+    """The cell number of a key, -1 when no reference lies in it."""
+    mask = table_keys.shape[0] - 1
+    slot = _hash_slot(key, mask)
+    while True:
+        found = table_keys[slot]
+        if found == key:
+            return table_cells[slot]
+        if found == -1:
+            return -1
+        slot = (slot + 1) & mask
+
+
+@_compile(inline="always")
+def _scan(first, last, xs, ys, zs, rows, qx, qy, qz, best_key, best_row, filled, buffer):
+    """Insert the sorted references first..last-1 into the (key, row) k-best lists, of
+    which ``filled`` slots are taken; returns the new count."""
+    k = best_key.shape[0]
+    count = last - first
+    for j in range(count):  # keys first (a loop without branches: vectorised)
+        dx = xs[first + j] - qx
+        dy = ys[first + j] - qy
+        dz = zs[first + j] - qz
+        buffer[j] = dx * dx + dy * dy + dz * dz  # the module's key, in its order
+    for j in range(count):
+        key = buffer[j]
+        row = rows[first + j]
+        if filled < k:
+            slot = filled
+            filled += 1
+        else:
+            worst = best_key[k - 1]
+            if key > worst or (key == worst and row > best_row[k - 1]):
+                continue
+            slot = k - 1
+        while slot > 0 and best_key[slot - 1] > key:
+            best_key[slot] = best_key[slot - 1]
+            best_row[slot] = best_row[slot - 1]
+            slot -= 1
+        while slot > 0 and best_key[slot - 1] == key and best_row[slot - 1] > row:  # ties
+            best_key[slot] = best_key[slot - 1]
+            best_row[slot] = best_row[slot - 1]
+            slot -= 1
+        best_key[slot] = key
+        best_row[slot] = row
+    return filled
+
+
+@_compile(inline="always")
+def _gap(offset, below, above):
+    """Distance in cells along one axis from a query to the cell ``offset`` cells from its
+    own; below / above: its distances to its own cell's lower / upper face."""
+    if offset < 0:
+        return below - offset - 1
+    if offset > 0:
+        return above + offset - 1
+    return 0.0
+
+
+@_compile(inline="always")
+def _reach(worst, h, margin):
+    """Squared distance in cells beyond which every reference has a key above ``worst``
+    (inf while the k-best list is not full). The bounds lose a rounding margin and a 1e-12
+    relative slack: keys and cell coordinates are within a few ulps of the exact values."""
+    if worst == np.inf:
+        return np.inf
+    reach = (np.sqrt(worst) * (1 + _SLACK) + margin) / h
+    return reach * reach * (1 + _SLACK)
+
+
+@_compile(inline="always")
+def _run(key, dense, table, hash_keys, hash_cells):
+    """(first, last) positions in the sorted references of the cell with linear ``key``:
+    table = prefix counts by key (dense) or run starts by cell number (hashed)."""
+    if dense:
+        return table[key], table[key + 1]
+    cell = _find(hash_keys, hash_cells, key)
+    if cell < 0:
+        return 0, 0
+    return table[cell], table[cell + 1]
+
+
+@_compile(inline="always")
+def _cell_of(x, low, h):
+    """Float cell coordinate (x - low) / h and its floor; the one formula for both sides."""
+    u = (x - low) / h
+    return u, np.int64(np.floor(u))
+
+
+@_compile
+def _counting_sort(keys, size):
+    """Rows [n] ordered by keys [n] in 0..size-1, ascending rows within a key; and the
+    prefix counts [size + 1] (row positions of key c: table[c]..table[c + 1])."""
+    table = np.zeros(size + 1, np.int64)
+    for key in keys:
+        table[key] += 1
+    total = 0
+    for c in range(size + 1):
+        total += table[c]
+        table[c] = total  # end of key c
+    order = np.empty(keys.shape[0], np.int64)
+    for i in range(keys.shape[0] - 1, -1, -1):  # backwards: ends become starts, stably
+        table[keys[i]] -= 1
+        order[table[keys[i]]] = i
+    return order, table
+
+
+def _block_offsets() -> np.ndarray:
+    """The 27 cell offsets of a 3x3x3 block [27,3], the query's own cell first, then the
+    faces, edges and corners: near cells first shrink the k-th key early."""
+    grid = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    return grid[np.argsort(np.abs(grid).sum(1), kind="stable")]
+
+
+_BLOCK = _block_offsets()
+
+
+@_compile
+def _search(query, reference, same, low, h, margin, max_table, row_offset, out_keys, out_rows,
+            proven):
+    """k nearest references [n,3] of the queries [m,3] (float64) in one scene.
+
+    ``same``: query is reference; ``max_table``: the most cells of a dense key table (else
+    hashed). Writes the keys and rows (+ row_offset; -1 / inf where the scene has fewer than
+    k) of the proven queries into out_keys / out_rows [m,k] and sets proven [m]."""
+    k = out_keys.shape[1]
+    n, m = reference.shape[0], query.shape[0]
+    ref_cell = np.empty((n, 3), np.int64)
+    top = np.zeros(3, np.int64)  # largest reference cell per axis
+    for i in range(n):
+        for a in range(3):
+            ref_cell[i, a] = _cell_of(reference[i, a], low[a], h)[1]
+            top[a] = max(top[a], ref_cell[i, a])
+    dims_y, dims_z = top[1] + 1, top[2] + 1
+    cells = (top[0] + 1) * dims_y * dims_z
+    dense = cells <= max_table
+    ref_key = (ref_cell[:, 0] * dims_y + ref_cell[:, 1]) * dims_z + ref_cell[:, 2]
+    hash_keys = np.empty(0, np.int64)
+    hash_cells = np.empty(0, np.int64)
+    if dense:
+        rows, table = _counting_sort(ref_key, cells)
+    else:
+        hash_keys, hash_cells, table, rows, _ = _bucket(ref_cell[:, 0], ref_cell[:, 1],
+                                                        ref_cell[:, 2], dims_y, dims_z)
+    xs, ys, zs = reference[rows, 0], reference[rows, 1], reference[rows, 2]
+    largest_cell = 0
+    for c in range(table.shape[0] - 1):
+        largest_cell = max(largest_cell, table[c + 1] - table[c])
+    buffer = np.empty(largest_cell)
+    # Queries grouped by cell, each group looking its block up once: inside the references'
+    # box by key (dense) or first appearance (hashed); queries outside it one by one.
+    if same:
+        q_cell = ref_cell
+        inside = np.ones(m, np.bool_)
+    else:
+        q_cell = np.empty((m, 3), np.int64)
+        inside = np.empty(m, np.bool_)
+        for i in range(m):
+            for a in range(3):
+                q_cell[i, a] = _cell_of(query[i, a], low[a], h)[1]
+            inside[i] = (q_cell[i, 0] <= top[0]) and (q_cell[i, 1] <= top[1]) \
+                and (q_cell[i, 2] <= top[2])
+    picked = np.flatnonzero(inside)
+    outside = np.flatnonzero(~inside)
+    if same and dense:
+        q_order, q_table = rows, table
+    else:
+        q_key = (q_cell[picked, 0] * dims_y + q_cell[picked, 1]) * dims_z + q_cell[picked, 2]
+        if dense:
+            local, q_table = _counting_sort(q_key, cells)
+        else:
+            _, _, q_table, local, _ = _bucket(q_cell[picked, 0], q_cell[picked, 1],
+                                              q_cell[picked, 2], dims_y, dims_z)
+        q_order = np.concatenate((picked[local], outside))
+    # group boundaries: where the cell changes, then one group per outside query
+    bounds = [0]
+    for i in range(1, picked.shape[0]):
+        a, b = q_order[i - 1], q_order[i]
+        if q_cell[a, 0] != q_cell[b, 0] or q_cell[a, 1] != q_cell[b, 1] \
+                or q_cell[a, 2] != q_cell[b, 2]:
+            bounds.append(i)
+    for i in range(picked.shape[0], m + 1):
+        bounds.append(i)
+    q_starts = np.array(bounds)
+    block = _BLOCK
+    block_first = np.empty(27, np.int64)
+    block_last = np.empty(27, np.int64)
+    best_key = np.empty(k)
+    best_row = np.empty(k, np.int64)
+    below = np.empty(3)
+    above = np.empty(3)
+    gap_sq = np.empty((3, 3))
+    for group in range(q_starts.shape[0] - 1):
+        head = q_order[q_starts[group]]
+        gx, gy, gz = q_cell[head, 0], q_cell[head, 1], q_cell[head, 2]
+        for o in range(27):
+            x, y, z = gx + block[o, 0], gy + block[o, 1], gz + block[o, 2]
+            block_first[o] = 0
+            block_last[o] = 0
+            if 0 <= x <= top[0] and 0 <= y <= top[1] and 0 <= z <= top[2]:
+                block_first[o], block_last[o] = _run((x * dims_y + y) * dims_z + z, dense,
+                                                     table, hash_keys, hash_cells)
+        for member in range(q_starts[group], q_starts[group + 1]):
+            q = q_order[member]
+            qx, qy, qz = query[q, 0], query[q, 1], query[q, 2]
+            for a in range(3):
+                u, c = _cell_of(query[q, a], low[a], h)
+                below[a] = u - c
+                above[a] = 1.0 - below[a]
+            for a in range(3):  # squared gaps to the cells at offset -1, 0, +1 per axis
+                gap_sq[a, 0] = below[a] * below[a]
+                gap_sq[a, 1] = 0.0
+                gap_sq[a, 2] = above[a] * above[a]
+            best_key[:] = np.inf
+            best_row[:] = _NONE
+            filled = 0
+            reach = np.inf
+            accounted = 0  # references scanned or proven farther than the k-th key
+            for o in range(27):
+                count = block_last[o] - block_first[o]
+                if count == 0:
+                    continue
+                accounted += count
+                if gap_sq[0, block[o, 0] + 1] + gap_sq[1, block[o, 1] + 1] \
+                        + gap_sq[2, block[o, 2] + 1] > reach:
+                    continue
+                filled = _scan(block_first[o], block_last[o], xs, ys, zs, rows, qx, qy, qz,
+                               best_key, best_row, filled, buffer)
+                reach = _reach(best_key[k - 1], h, margin)
+            near = min(below.min(), above.min())  # cells to the nearest face of its own cell
+            radius = 1
+            while True:
+                if accounted == n or (near + radius) ** 2 > reach:
+                    proven[q] = True
+                    break
+                radius += 1
+                if radius > MAX_RING:
+                    break
+                # the ring of cells at Chebyshev distance ``radius`` from the query's cell
+                for x in range(max(gx - radius, 0), min(gx + radius, top[0]) + 1):
+                    x_face = x == gx - radius or x == gx + radius
+                    gap_x = _gap(x - gx, below[0], above[0])
+                    for y in range(max(gy - radius, 0), min(gy + radius, top[1]) + 1):
+                        gap_y = _gap(y - gy, below[1], above[1])
+                        if x_face or y == gy - radius or y == gy + radius:
+                            z_first, z_last, z_step = (max(gz - radius, 0),
+                                                       min(gz + radius, top[2]), 1)
+                        else:  # only the two z faces
+                            z_first, z_last, z_step = gz - radius, gz + radius, 2 * radius
+                        for z in range(z_first, z_last + 1, z_step):
+                            if z < 0 or z > top[2]:
+                                continue
+                            first, last = _run((x * dims_y + y) * dims_z + z, dense, table,
+                                               hash_keys, hash_cells)
+                            if first == last:
+                                continue
+                            accounted += last - first
+                            gap_z = _gap(z - gz, below[2], above[2])
+                            if gap_x * gap_x + gap_y * gap_y + gap_z * gap_z > reach:
+                                continue
+                            filled = _scan(first, last, xs, ys, zs, rows, qx, qy, qz,
+                                           best_key, best_row, filled, buffer)
+                            reach = _reach(best_key[k - 1], h, margin)
+            if proven[q]:
+                for j in range(k):
+                    missing = best_row[j] == _NONE
+                    out_keys[q, j] = np.inf if missing else best_key[j]
+                    out_rows[q, j] = -1 if missing else best_row[j] + row_offset
+
+
+def numba_knn(query: np.ndarray, reference: np.ndarray, k: int, q_bounds: list[int],
+              r_bounds: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact kNN of float64 query [M,3] among reference [N,3] (scenes by the bounds [B+1]).
+
+    Returns (keys [M,k] float64 exact keys, rows [M,k] int64 reference rows (-1 / inf where
+    the scene has fewer than k), left [L] query rows not proven here, whose keys and rows
+    the caller fills) - the contract of ``knn_grid.grid_knn``."""
+    num_query = query.shape[0]
+    keys = np.empty((num_query, k))
+    rows = np.empty((num_query, k), dtype=np.int64)
+    proven = np.zeros(num_query, dtype=bool)
+    for b in range(len(q_bounds) - 1):
+        q0, q1, r0, r1 = q_bounds[b], q_bounds[b + 1], r_bounds[b], r_bounds[b + 1]
+        if q1 == q0:
+            continue
+        if r1 == r0:  # no reference in the scene: nothing to find
+            keys[q0:q1], rows[q0:q1], proven[q0:q1] = np.inf, -1, True
+            continue
+        q_part, r_part = query[q0:q1], reference[r0:r1]
+        same = query is reference and q0 == r0 and q1 == r1
+        low = r_part.min(0) if same else np.minimum(q_part.min(0), r_part.min(0))
+        high = r_part.max(0) if same else np.maximum(q_part.max(0), r_part.max(0))
+        extent = float((high - low).max())
+        if not extent > 0:  # every point identical: one cell
+            extent = 1.0
+        side, _ = cell_size(r_part, np.zeros(r1 - r0, dtype=np.int64), low[None], extent, k)
+        side = max(SIDE_FACTOR * side, extent * 2.0**-19)
+        if (extent / side + 2) ** 3 >= 2.0**60:  # cell keys would overflow: the caller's path
+            continue
+        # rounding of (p - low) / side and of the bounds: a few ulps of the coordinates and
+        # of the cell coordinates (as knn_grid)
+        largest = float(np.maximum(np.abs(low), np.abs(high)).max())
+        margin = 16 * _EPS * (largest + extent + 2 * side)
+        max_table = TABLE_CELLS_PER_POINT * (q1 - q0 + r1 - r0) + TABLE_CELLS
+        _search(r_part if same else q_part, r_part, same, low, side, margin, max_table, r0,
+                keys[q0:q1], rows[q0:q1], proven[q0:q1])
+    return keys, rows, np.flatnonzero(~proven)
