@@ -10,8 +10,9 @@ import torch
 
 from odinseg.errors import InputError
 from odinseg.geometry import choose_backend, knn
+from odinseg.geometry.knn import numba_available
 
-FAST_BACKENDS = ["grid", "kdtree", "chunked"]
+FAST_BACKENDS = ["grid", "kdtree", "chunked", *(["numba"] if numba_available() else [])]
 
 
 def python_knn(query, reference, k, query_offsets=None, reference_offsets=None):
@@ -117,7 +118,7 @@ def test_ties_are_ordered_by_index():
 
 
 def test_auto_backend_and_errors():
-    assert choose_backend(torch.device("cpu")) == "grid"
+    assert choose_backend(torch.device("cpu")) == ("numba" if numba_available() else "grid")
     assert choose_backend(torch.device("cuda")) == "chunked"
     points = torch.rand(5, 3)
     bad = points.clone()

@@ -76,7 +76,9 @@ def test_grid_self_knn_matches_brute(name, k):
     assert_same(knn(points, points, k, backend="grid"), knn(points, points, k, backend="brute"))
 
 
-def test_grid_is_the_cpu_default():
+def test_grid_is_the_cpu_default_without_numba(monkeypatch):
+    monkeypatch.setattr(importlib.import_module("odinseg.geometry.knn"), "numba_available",
+                        lambda: False)
     assert choose_backend(torch.device("cpu")) == "grid"
 
 

@@ -17,6 +17,7 @@ from odinseg.geometry.interpolate import (
     weighted_gather,
     weighted_gather_reference,
 )
+from odinseg.geometry.knn import numba_available
 from odinseg.model.batch import ImageBatch, SceneBatch
 from odinseg.model.fusion import KNN_ATTENTION, knn_attention_reference
 from odinseg.model.odin import ODIN, _row_image
@@ -100,7 +101,8 @@ def test_fast_knn_matches_exact_knn_without_ties():
 
 
 def test_fast_knn_choice_and_tree_reuse():
-    assert choose_backend(torch.device("cpu")) == "grid"
+    exact_default = "numba" if numba_available() else "grid"
+    assert choose_backend(torch.device("cpu")) == exact_default
     gen = torch.Generator().manual_seed(3)
     reference = torch.rand(200, 3, generator=gen)
     query = torch.rand(40, 3, generator=gen)
@@ -114,8 +116,8 @@ def test_fast_knn_choice_and_tree_reuse():
         moved = knn(query, reference, 4)
         assert torch.equal(moved[1], knn(query, reference, 4, backend="kdtree")[1])
         with fast_knn(False):
-            assert choose_backend(torch.device("cpu")) == "grid"
-    assert choose_backend(torch.device("cpu")) == "grid"
+            assert choose_backend(torch.device("cpu")) == exact_default
+    assert choose_backend(torch.device("cpu")) == exact_default
 
 
 def test_row_image_convolutions_match_the_column_layout():

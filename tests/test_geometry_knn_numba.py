@@ -1,0 +1,167 @@
+"""The "numba" kNN backend (compiled lattice search, odinseg.geometry.knn_numba) against the
+float64 brute-force reference and the numpy grid backend: the same indices and distances bit
+for bit, ties by ascending index. Skipped where numba is not installed."""
+
+from __future__ import annotations
+
+import importlib
+
+import pytest
+import torch
+from test_geometry_knn_grid import assert_same, clouds, lattice, room_surface
+
+from odinseg.errors import InputError
+from odinseg.geometry import choose_backend, knn
+
+pytest.importorskip("numba")
+numba_module = importlib.import_module("odinseg.geometry.knn_numba")
+knn_module = importlib.import_module("odinseg.geometry.knn")
+
+
+@pytest.mark.parametrize("name", list(clouds()))
+@pytest.mark.parametrize("k", [1, 8, 27])
+def test_numba_self_knn_matches_brute_and_grid(name, k):
+    points = clouds()[name]
+    got = knn(points, points, k, backend="numba")
+    assert_same(got, knn(points, points, k, backend="brute"))
+    assert_same(got, knn(points, points, k, backend="grid"))
+
+
+def test_numba_is_the_cpu_default():
+    assert choose_backend(torch.device("cpu")) == "numba"
+    assert choose_backend(torch.device("cuda")) == "chunked"
+
+
+def test_numba_backend_without_numba_is_an_input_error(monkeypatch):
+    monkeypatch.setattr(knn_module, "numba_available", lambda: False)
+    assert choose_backend(torch.device("cpu")) == "grid"
+    with pytest.raises(InputError, match="backend: 'numba' needs the numba package"):
+        knn(torch.rand(4, 3), torch.rand(4, 3), 2, backend="numba")
+
+
+def test_numba_ties_by_index_on_lattice_and_copies():
+    points = torch.tensor([[0, 0, 0], [0, 0, 1], [1, 0, 0], [0, -1, 0], [-1, 0, 0],
+                           [0, 1, 0], [0, 0, -1], [0, 0, 0]], dtype=torch.float32)
+    d, i = knn(points[:1], points, 5, backend="numba")
+    assert i.tolist() == [[0, 7, 1, 2, 3]]
+    assert d.tolist() == [[0.0, 0.0, 1.0, 1.0, 1.0]]
+    base = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    copies = base.repeat(30, 1)  # every point 30 times: rows of equal key by ascending index
+    d, i = knn(copies, copies, 8, backend="numba")
+    assert torch.equal(i, (torch.arange(120) % 4)[:, None] + 4 * torch.arange(8))
+    assert bool((d == 0).all())
+    # an exact lattice: most rows tie at the k-th key; 26 neighbours at three distances
+    grid = lattice(10, spacing=0.04)
+    assert_same(knn(grid, grid, 27, backend="numba"), knn(grid, grid, 27, backend="brute"))
+
+
+@pytest.mark.parametrize("k", [1, 8])
+def test_numba_queries_other_than_references(k):
+    g = torch.Generator().manual_seed(1)
+    reference = room_surface(0.08, jitter=0.4)
+    inside = reference[torch.randint(0, reference.shape[0], (2000,), generator=g)] \
+        + 0.01 * torch.randn(2000, 3, generator=g)
+    far = torch.rand(50, 3, generator=g) * 30 - 10  # isolated queries: the kdtree path
+    query = torch.cat([inside, far, reference[:100]])
+    assert_same(knn(query, reference, k, backend="numba"),
+                knn(query, reference, k, backend="brute"))
+
+
+def test_numba_scenes_empty_scenes_and_k_above_scene_size():
+    g = torch.Generator().manual_seed(3)
+    a = room_surface(0.08, jitter=0.4, seed=3)
+    b = lattice(9) + 100.0
+    c = torch.rand(5, 3, generator=g)
+    reference = torch.cat([a, b, c])
+    query = torch.cat([a[:700], torch.rand(20, 3, generator=g), b[::3], torch.rand(9, 3)])
+    # scene 1 has queries but no references, scene 4 references but no queries
+    qo = torch.tensor([0, 700, 720, 720 + b[::3].shape[0], query.shape[0], query.shape[0]])
+    ro = torch.tensor([0, a.shape[0], a.shape[0], a.shape[0] + b.shape[0],
+                       a.shape[0] + b.shape[0] + 3, reference.shape[0]])
+    for k in (1, 8):  # k = 8 > the 3 references of scene 3
+        got = knn(query, reference, k, query_offsets=qo, reference_offsets=ro, backend="numba")
+        assert_same(got, knn(query, reference, k, query_offsets=qo, reference_offsets=ro,
+                             backend="brute"))
+        assert bool((got[1][700:720] == -1).all()) and bool(torch.isinf(got[0][700:720]).all())
+    # the same tensor as query and reference, with other offsets per side
+    points = torch.cat([a, b])
+    po = torch.tensor([0, a.shape[0], points.shape[0]])
+    shifted = torch.tensor([0, 10, points.shape[0]])
+    assert_same(knn(points, points, 8, query_offsets=po, reference_offsets=shifted,
+                    backend="numba"),
+                knn(points, points, 8, query_offsets=po, reference_offsets=shifted,
+                    backend="brute"))
+
+
+def test_numba_small_and_empty_inputs():
+    g = torch.Generator().manual_seed(2)
+    query = torch.rand(7, 3, generator=g)
+    reference = torch.rand(3, 3, generator=g)
+    for q, r, k in [(query, reference, 5), (query, reference[:1], 4), (query[:1], query[:1], 3),
+                    (query, reference, 1)]:
+        assert_same(knn(q, r, k, backend="numba"), knn(q, r, k, backend="brute"))
+    d, i = knn(query, reference[:0], 4, backend="numba")
+    assert bool((i == -1).all()) and bool(torch.isinf(d).all())
+    assert knn(query[:0], reference, 4, backend="numba")[0].shape == (0, 4)
+    same = torch.zeros(20, 3)  # all points identical: no extent
+    assert_same(knn(same, same, 8, backend="numba"), knn(same, same, 8, backend="brute"))
+    line = torch.zeros(200, 3)
+    line[:, 0] = torch.arange(200) * 0.02  # one-dimensional cloud
+    assert_same(knn(line, line, 8, backend="numba"), knn(line, line, 8, backend="brute"))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_numba_far_from_origin(dtype):
+    # a room 10 km from the origin (float32: 1 mm resolution there)
+    points = room_surface(0.08, jitter=0.3).to(torch.float64) + torch.tensor(
+        [10000.0, -7000.0, 250.0], dtype=torch.float64)
+    points = points.to(dtype)
+    assert_same(knn(points, points, 8, backend="numba"), knn(points, points, 8, backend="brute"))
+
+
+def test_numba_hashed_cells(monkeypatch):
+    # no dense key table: the occupied cells are hashed (large or sparse scenes)
+    monkeypatch.setattr(numba_module, "TABLE_CELLS", 0)
+    monkeypatch.setattr(numba_module, "TABLE_CELLS_PER_POINT", 0)
+    cases = clouds()
+    g = torch.Generator().manual_seed(5)
+    reference = cases["voxel_means"]
+    query = torch.cat([reference[::3] + 0.005 * torch.randn(reference[::3].shape, generator=g),
+                       torch.rand(30, 3, generator=g) * 20 - 5])
+    for q, r in [(cases["lattice_with_copies"],) * 2, (cases["clustered"],) * 2,
+                 (query, reference)]:
+        assert_same(knn(q, r, 8, backend="numba"), knn(q, r, 8, backend="brute"))
+
+
+def test_numba_compiles_without_a_writable_cache(monkeypatch):
+    # numba refuses cache=True where no cache folder is writable: compile without the cache
+    numba = pytest.importorskip("numba")
+    real_njit = numba.njit
+
+    def njit(*args, **options):
+        if options.get("cache"):
+            raise RuntimeError("cannot cache function: no locator available")
+        return real_njit(*args, **options)
+
+    monkeypatch.setattr(numba, "njit", njit)
+
+    def add(a, b):
+        return a + b
+
+    compiled = numba_module._compile(add)
+    assert compiled(2, 3) == 5 and not compiled._cache_hits and hasattr(compiled, "py_func")
+
+
+@pytest.mark.slow
+def test_numba_user_size_matches_the_grid_backend():
+    # about 200k voxel centres of a room's surfaces, 2 cm: exact centres (ties everywhere)
+    # and jittered means; numba against the grid backend on all rows (both exact, tested
+    # against brute force above) and the brute force on a sample
+    for jitter in (0.0, 0.45):
+        points = room_surface(0.02, size=(4.6, 4.0, 2.8), jitter=jitter, seed=4)
+        assert points.shape[0] >= 200_000
+        got = knn(points, points, 8, backend="numba")
+        assert_same(got, knn(points, points, 8, backend="grid"))
+        sample = torch.arange(0, points.shape[0], 211)
+        assert_same((got[0][sample], got[1][sample]),
+                    knn(points[sample], points, 8, backend="brute"))
