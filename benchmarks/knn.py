@@ -1,8 +1,11 @@
-"""Exact kNN at the model's voxel levels: the grid backend (new CPU default), the kdtree
-backend (the previous default: scipy cKDTree candidates + the exactness pass) and scipy's
-cKDTree build + query alone (the bar; not bound by the tie rule), on the same points, one
-thread, in one run. Also the transfer searches (IDW stride-4 points <- 4 cm voxels, k = 8;
-pixel -> target point, k = 1). Prints medians over repeats, ratios and the machine's load.
+"""Exact kNN at the model's voxel levels: the numba backend (compiled lattice search, the
+CPU default with numba installed), the grid backend (numpy, the default without numba), the
+kdtree backend (scipy cKDTree candidates + the exactness pass) and scipy's cKDTree build +
+query alone (the bar; not bound by the tie rule), on the same points, one thread, in one
+run. Also the transfer searches (IDW stride-4 points <- 4 cm voxels, k = 8; pixel -> target
+point, k = 1). Prints medians over repeats of the process CPU time (on a shared machine wall
+time mostly measures waiting for a core), ratios, numba's first-call compile (or cache load)
+cost and the machine's load.
 
     PYTHONPATH=$PWD python benchmarks/knn.py [--repeats 5] [--json out.json]
 """
@@ -50,11 +53,12 @@ def voxel_centres(points, size: float):
 
 
 def median_seconds(fn, repeats: int) -> float:
+    """Median CPU seconds of the process (one thread) over ``repeats`` calls."""
     times = []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = time.process_time()
         fn()
-        times.append(time.perf_counter() - start)
+        times.append(time.process_time() - start)
     return statistics.median(times)
 
 
@@ -77,9 +81,18 @@ def main(argv: list[str] | None = None) -> int:
     from scipy.spatial import cKDTree
 
     from odinseg.geometry import knn
+    from odinseg.geometry.knn import numba_available
 
     torch.set_num_threads(1)
     print(f"torch {torch.__version__}, one thread; before: {load()}", flush=True)
+    fast = numba_available()
+    if fast:
+        start, wall = time.process_time(), time.perf_counter()
+        knn(torch.rand(64, 3), torch.rand(64, 3), 8, backend="numba")
+        print(f"numba first call (compile, or load from its cache): "
+              f"{time.process_time() - start:.2f} s CPU, {time.perf_counter() - wall:.2f} s wall")
+    else:
+        print("numba is not installed (pip install 'odinseg[fast]'): no numba column")
     scan = room_points(args.samples)
     cases = []
     levels = {size: voxel_centres(scan, size) for size in (0.02, 0.04, 0.08, 0.16)}
@@ -91,8 +104,9 @@ def main(argv: list[str] | None = None) -> int:
     cases.append(("IDW 2 cm <- 4 cm voxels", levels[0.02], levels[0.04], args.k))
     cases.append(("pixel -> target (k=1)", pixels, levels[0.02], 1))
     rows = []
-    header = (f"{'case':30s} {'M':>7s} {'N':>7s} {'grid ms':>8s} {'kdtree ms':>9s} "
-              f"{'cKDTree ms':>10s} {'grid/old':>8s} {'grid vs cKDTree':>15s} exact")
+    header = (f"{'case':30s} {'M':>7s} {'N':>7s} {'numba ms':>8s} {'grid ms':>8s} "
+              f"{'kdtree ms':>9s} {'cKDTree ms':>10s} {'numba vs cKDTree':>16s} "
+              f"{'grid vs cKDTree':>15s} exact")
     print(header)
     for name, query, reference, k in cases:
         knn(query[:64], reference, k)  # warm-up: lazy imports
@@ -101,23 +115,25 @@ def main(argv: list[str] | None = None) -> int:
         def ckdtree(r64=r64, q64=q64, k=k):
             cKDTree(r64).query(q64, k=k, workers=1)
 
-        grid = knn(query, reference, k, backend="grid")
+        def timed(backend, q=query, r=reference, k=k):
+            return median_seconds(lambda: knn(q, r, k, backend=backend), args.repeats)
+
         old = knn(query, reference, k, backend="kdtree")
-        exact = torch.equal(grid[0], old[0]) and torch.equal(grid[1], old[1])
-        t_grid = median_seconds(lambda q=query, r=reference, k=k: knn(q, r, k, backend="grid"), args.repeats)
-        t_old = median_seconds(lambda q=query, r=reference, k=k: knn(q, r, k, backend="kdtree"), args.repeats)
-        t_ckd = median_seconds(ckdtree, args.repeats)
+        results = [knn(query, reference, k, backend=b) for b in ("grid", "numba")[:1 + fast]]
+        exact = all(torch.equal(d, old[0]) and torch.equal(i, old[1]) for d, i in results)
+        t_numba = timed("numba") if fast else float("nan")
+        t_grid, t_old, t_ckd = timed("grid"), timed("kdtree"), median_seconds(ckdtree, args.repeats)
         row = {"case": name, "queries": query.shape[0], "references": reference.shape[0], "k": k,
-               "grid_s": t_grid, "kdtree_s": t_old, "ckdtree_s": t_ckd,
-               "speedup_vs_old": t_old / t_grid, "speed_vs_ckdtree": t_ckd / t_grid,
-               "grid_equals_kdtree": exact}
+               "numba_s": t_numba, "grid_s": t_grid, "kdtree_s": t_old, "ckdtree_s": t_ckd,
+               "numba_vs_ckdtree": t_ckd / t_numba, "grid_vs_ckdtree": t_ckd / t_grid,
+               "equal_to_kdtree": exact}
         rows.append(row)
-        print(f"{name:30s} {query.shape[0]:7d} {reference.shape[0]:7d} {t_grid * 1e3:8.1f} "
-              f"{t_old * 1e3:9.1f} {t_ckd * 1e3:10.1f} {t_old / t_grid:7.2f}x "
-              f"{t_ckd / t_grid:14.2f}x {exact}", flush=True)
+        print(f"{name:30s} {query.shape[0]:7d} {reference.shape[0]:7d} {t_numba * 1e3:8.1f} "
+              f"{t_grid * 1e3:8.1f} {t_old * 1e3:9.1f} {t_ckd * 1e3:10.1f} "
+              f"{t_ckd / t_numba:15.2f}x {t_ckd / t_grid:14.2f}x {exact}", flush=True)
     print(f"after: {load()}")
-    print("grid vs cKDTree > 1 means the grid backend is faster than cKDTree build+query; "
-          "exact: grid == kdtree backend (both follow the lowest-index tie rule)")
+    print("X vs cKDTree > 1 means backend X is faster than cKDTree build+query (CPU time); "
+          "exact: numba == grid == kdtree backend (all follow the lowest-index tie rule)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"rows": rows, "torch": torch.__version__, "numpy": np.__version__}, f,
