@@ -320,4 +320,4 @@ def test_lattice_ties_against_the_official_heap():
             if not boundary[row]:
                 assert ours == theirs, (backend, row)
             differ += ours != theirs
-    assert differ == 4 * 48  # the official heap keeps other tied rows (same in every backend)
+    assert differ == (1 + len(FAST_BACKENDS)) * 48  # the official heap keeps other tied rows (in every backend)

@@ -548,9 +548,9 @@ def _knn_cells(query: torch.Tensor, reference: torch.Tensor, k: int, q_offsets: 
 
     q = query.detach().to("cpu", torch.float64).numpy()
     r = q if reference is query else reference.detach().to("cpu", torch.float64).numpy()
-    with np.errstate(over="ignore", invalid="ignore"):
+    with np.errstate(over="ignore", invalid="ignore"):  # (the rows in ``left`` are unset)
         keys, rows, left = cell_knn(q, r, k, q_offsets.tolist(), r_offsets.tolist())
-    distances = torch.from_numpy(np.sqrt(keys)).to(dtype)
+        distances = torch.from_numpy(np.sqrt(keys)).to(dtype)
     indices = torch.from_numpy(rows)
     if left.size:
         sub = torch.from_numpy(left)
