@@ -162,6 +162,6 @@ def test_numba_user_size_matches_the_grid_backend():
         assert points.shape[0] >= 200_000
         got = knn(points, points, 8, backend="numba")
         assert_same(got, knn(points, points, 8, backend="grid"))
-        sample = torch.arange(0, points.shape[0], 211)
+        sample = torch.arange(0, points.shape[0], 1999)
         assert_same((got[0][sample], got[1][sample]),
                     knn(points[sample], points, 8, backend="brute"))

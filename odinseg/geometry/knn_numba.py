@@ -6,20 +6,22 @@ is ``dx*dx + dy*dy + dz*dz`` in float64 with d = reference - query, evaluated in
 ordered by ascending row.
 
 Layout (one scene at a time, own origin ``low`` = the minimum corner of its queries and
-references, own cell side h). Point p lies in cell ``floor((p - low) / h)`` per axis. Cells
-are numbered in order of first appearance through an open-addressing hash table of their
-linear keys, and the references are bucketed by a counting sort on that number, so the rows
-of one cell are one contiguous run, ascending (voxel centres arrive in key order, so the
-runs of neighbouring cells mostly lie close in memory). Only occupied cells take memory:
-O(N) for any extent.
+references, own cell side h: SIDE_FACTOR x ``knn_grid.cell_size``). Point p lies in cell
+``floor((p - low) / h)`` per axis, linear key ``(x * Dy + y) * Dz + z``. The references are
+counting-sorted by key into a dense prefix-count table (cells of one z column are then one
+contiguous run), or, when the grid has more than TABLE_CELLS_PER_POINT cells a point (plus
+TABLE_CELLS), bucketed by an open-addressing hash table of the occupied cells (O(N) memory
+for any extent, slower lookups). Within a cell, rows ascend.
 
-Search. Queries are grouped by cell the same way; each group reads the 3x3x3 cells around its
-cell once, and each of its queries keeps a k-best list ordered by (key, row) while it scans
-them. A query is proven when its k-th key is below the squared distance from the query to the
-outside of the cells read so far (a rounding margin included, as in ``knn_grid``), or when
-they hold its whole scene; otherwise it reads the next ring of cells (5^3, 7^3, 9^3 blocks).
-Queries still unproven after ``MAX_RING`` (isolated points, very uneven density) are
-returned as ``left`` for the caller's kdtree path, so the result is exact for every input.
+Search. Queries are grouped by cell; each group looks up the 3x3x3 cells around its cell
+once, and each of its queries keeps a k-best list ordered by (key, row) while it scans them,
+its own cell first, then faces, edges and corners, skipping a cell whose distance from the
+query is beyond the current k-th key. A query is proven when its k-th key is below the
+squared distance from the query to the outside of the cells read so far (a rounding margin
+and a 1e-12 relative slack included, as in ``knn_grid``), or when they hold its whole
+scene; otherwise it reads the next ring of cells (5^3, 7^3, 9^3 blocks). Queries still
+unproven after ``MAX_RING`` (isolated points, very uneven density) are returned as
+``left`` for the caller's kdtree path, so the result is exact for every input. One thread.
 """
 
 from __future__ import annotations
@@ -73,7 +75,7 @@ def _bucket(cx, cy, cz, dims_y, dims_z):
 
     Returns (table_keys [T], table_cells [T]: the hash table, -1 = empty slot; starts [C+1]:
     cell c's rows are order[starts[c]:starts[c + 1]]; order [n]: rows by cell, ascending within
-    a cell; cell_of [n]: the cell of each row)."""
+    a cell)."""
     n = cx.shape[0]
     size = 16
     while size < 2 * n:
@@ -103,7 +105,7 @@ def _bucket(cx, cy, cz, dims_y, dims_z):
         cell = cell_of[i]
         order[fill[cell]] = i
         fill[cell] += 1
-    return table_keys, table_cells, starts, order, cell_of
+    return table_keys, table_cells, starts, order
 
 
 @_compile(inline="always")
@@ -249,7 +251,7 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
     if dense:
         rows, table = _counting_sort(ref_key, cells)
     else:
-        hash_keys, hash_cells, table, rows, _ = _bucket(ref_cell[:, 0], ref_cell[:, 1],
+        hash_keys, hash_cells, table, rows = _bucket(ref_cell[:, 0], ref_cell[:, 1],
                                                         ref_cell[:, 2], dims_y, dims_z)
     xs, ys, zs = reference[rows, 0], reference[rows, 1], reference[rows, 2]
     largest_cell = 0
@@ -272,13 +274,13 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
     picked = np.flatnonzero(inside)
     outside = np.flatnonzero(~inside)
     if same and dense:
-        q_order, q_table = rows, table
+        q_order = rows
     else:
         q_key = (q_cell[picked, 0] * dims_y + q_cell[picked, 1]) * dims_z + q_cell[picked, 2]
         if dense:
-            local, q_table = _counting_sort(q_key, cells)
+            local, _ = _counting_sort(q_key, cells)
         else:
-            _, _, q_table, local, _ = _bucket(q_cell[picked, 0], q_cell[picked, 1],
+            _, _, _, local = _bucket(q_cell[picked, 0], q_cell[picked, 1],
                                               q_cell[picked, 2], dims_y, dims_z)
         q_order = np.concatenate((picked[local], outside))
     # group boundaries: where the cell changes, then one group per outside query
