@@ -13,7 +13,12 @@ rounded to the output dtype; it is ascending too, but two neighbours whose keys 
 ulp may share a returned distance while keeping their key order.
 
 Backends (chosen in ``choose_backend``, the one place that decides):
-- ``"grid"``: the default on CPU. A hashed block search (``_GridSearch``): the reference
+- ``"numba"``: the default on CPU when numba is installed (``odinseg[fast]``). The same
+  kind of cell search as ``"grid"`` in compiled loops (``knn_numba``): per query a (key,
+  row) k-best list over the 3x3x3 cells around it, cells beyond the k-th key skipped, further
+  rings until the rounding-safe bound proves the list; the rest go to the ``"kdtree"`` path.
+  Bit-identical to ``"grid"`` (the same float64 keys in the same operation order).
+- ``"grid"``: the default on CPU without numba. A hashed block search (``_GridSearch``): the reference
   points are sorted into cubic cells (a side picked from the cloud's density, one origin per
   scene), a prefix-count table over the cell keys (dense, or binary search over the sorted
   keys when the grid is too large for the table) gives the points of any run of cells along
@@ -458,7 +463,7 @@ def knn(
     module's result rule (ties by ascending index); missing neighbours (k > reference points
     of that scene, or N = 0) are index -1 and distance +inf. Distances are in the promoted
     dtype of the inputs and carry no gradient (gather the points to differentiate offsets).
-    ``backend``: "auto" | "kdtree" | "chunked" | "brute" | "kdtree_fast" (see
+    ``backend``: "auto" | "numba" | "grid" | "kdtree" | "chunked" | "brute" | "kdtree_fast" (see
     ``choose_backend``; "kdtree_fast" is not bound by the result rule);
     ``chunk_bytes``: memory budget of one distance block of the chunked backend.
     """
