@@ -12,6 +12,9 @@ from odinseg.errors import InputError
 from odinseg.geometry import choose_backend, knn
 
 grid_module = importlib.import_module("odinseg.geometry.knn_grid")
+# the two cell-search backends (numpy grid, compiled numba) share the behaviour tests below
+CELL_BACKENDS = ["grid", pytest.param("numba", marks=pytest.mark.skipif(
+    importlib.util.find_spec("numba") is None, reason="numba not installed"))]
 
 
 def assert_same(a, b):
@@ -82,54 +85,62 @@ def test_grid_is_the_cpu_default_without_numba(monkeypatch):
     assert choose_backend(torch.device("cpu")) == "grid"
 
 
+@pytest.mark.parametrize("backend", CELL_BACKENDS)
 @pytest.mark.parametrize("k", [1, 8])
-def test_grid_queries_other_than_references(k):
+def test_cell_backend_queries_other_than_references(backend, k):
     g = torch.Generator().manual_seed(1)
     reference = room_surface(0.08, jitter=0.4)
     inside = reference[torch.randint(0, reference.shape[0], (2000,), generator=g)] \
         + 0.01 * torch.randn(2000, 3, generator=g)
-    far = torch.rand(50, 3, generator=g) * 30 - 10  # isolated queries: the fallback path
+    far = torch.rand(50, 3, generator=g) * 30 - 10  # isolated queries: the kdtree fallback
     query = torch.cat([inside, far, reference[:100]])
-    assert_same(knn(query, reference, k, backend="grid"),
+    assert_same(knn(query, reference, k, backend=backend),
                 knn(query, reference, k, backend="brute"))
 
 
-def test_grid_ties_by_index_on_lattice_and_copies():
+@pytest.mark.parametrize("backend", CELL_BACKENDS)
+def test_cell_backend_ties_by_index_on_lattice_and_copies(backend):
     points = torch.tensor([[0, 0, 0], [0, 0, 1], [1, 0, 0], [0, -1, 0], [-1, 0, 0],
                            [0, 1, 0], [0, 0, -1], [0, 0, 0]], dtype=torch.float32)
-    d, i = knn(points[:1], points, 5, backend="grid")
+    d, i = knn(points[:1], points, 5, backend=backend)
     assert i.tolist() == [[0, 7, 1, 2, 3]]
+    assert d.tolist() == [[0.0, 0.0, 1.0, 1.0, 1.0]]
     base = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
-    copies = base.repeat(30, 1)
-    d, i = knn(copies, copies, 8, backend="grid")
+    copies = base.repeat(30, 1)  # every point 30 times: rows of equal key by ascending index
+    d, i = knn(copies, copies, 8, backend=backend)
     assert torch.equal(i, (torch.arange(120) % 4)[:, None] + 4 * torch.arange(8))
     assert bool((d == 0).all())
+    # an exact lattice: most rows tie at the k-th key; 26 neighbours at three distances
+    grid = lattice(10, spacing=0.04)
+    assert_same(knn(grid, grid, 27, backend=backend), knn(grid, grid, 27, backend="brute"))
 
 
+@pytest.mark.parametrize("backend", CELL_BACKENDS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_grid_far_from_origin(dtype):
+def test_cell_backend_far_from_origin(backend, dtype):
     # a room 10 km from the origin, 2 cm voxel centres (float32: 1 mm resolution there)
     points = room_surface(0.08, jitter=0.3).to(torch.float64) + torch.tensor(
         [10000.0, -7000.0, 250.0], dtype=torch.float64)
     points = points.to(dtype)
-    assert_same(knn(points, points, 8, backend="grid"), knn(points, points, 8, backend="brute"))
+    assert_same(knn(points, points, 8, backend=backend), knn(points, points, 8, backend="brute"))
 
 
-def test_grid_small_and_empty_inputs():
+@pytest.mark.parametrize("backend", CELL_BACKENDS)
+def test_cell_backend_small_and_empty_inputs(backend):
     g = torch.Generator().manual_seed(2)
     query = torch.rand(7, 3, generator=g)
     reference = torch.rand(3, 3, generator=g)
     for q, r, k in [(query, reference, 5), (query, reference[:1], 4), (query[:1], query[:1], 3),
                     (query, reference, 1)]:
-        assert_same(knn(q, r, k, backend="grid"), knn(q, r, k, backend="brute"))
-    d, i = knn(query, reference[:0], 4, backend="grid")
+        assert_same(knn(q, r, k, backend=backend), knn(q, r, k, backend="brute"))
+    d, i = knn(query, reference[:0], 4, backend=backend)
     assert bool((i == -1).all()) and bool(torch.isinf(d).all())
-    assert knn(query[:0], reference, 4, backend="grid")[0].shape == (0, 4)
+    assert knn(query[:0], reference, 4, backend=backend)[0].shape == (0, 4)
     same = torch.zeros(20, 3)  # all points identical: no extent
-    assert_same(knn(same, same, 8, backend="grid"), knn(same, same, 8, backend="brute"))
+    assert_same(knn(same, same, 8, backend=backend), knn(same, same, 8, backend="brute"))
     line = torch.zeros(200, 3)
     line[:, 0] = torch.arange(200) * 0.02  # one-dimensional cloud
-    assert_same(knn(line, line, 8, backend="grid"), knn(line, line, 8, backend="brute"))
+    assert_same(knn(line, line, 8, backend=backend), knn(line, line, 8, backend="brute"))
 
 
 def test_grid_scenes():

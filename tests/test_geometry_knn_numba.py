@@ -39,34 +39,6 @@ def test_numba_backend_without_numba_is_an_input_error(monkeypatch):
         knn(torch.rand(4, 3), torch.rand(4, 3), 2, backend="numba")
 
 
-def test_numba_ties_by_index_on_lattice_and_copies():
-    points = torch.tensor([[0, 0, 0], [0, 0, 1], [1, 0, 0], [0, -1, 0], [-1, 0, 0],
-                           [0, 1, 0], [0, 0, -1], [0, 0, 0]], dtype=torch.float32)
-    d, i = knn(points[:1], points, 5, backend="numba")
-    assert i.tolist() == [[0, 7, 1, 2, 3]]
-    assert d.tolist() == [[0.0, 0.0, 1.0, 1.0, 1.0]]
-    base = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
-    copies = base.repeat(30, 1)  # every point 30 times: rows of equal key by ascending index
-    d, i = knn(copies, copies, 8, backend="numba")
-    assert torch.equal(i, (torch.arange(120) % 4)[:, None] + 4 * torch.arange(8))
-    assert bool((d == 0).all())
-    # an exact lattice: most rows tie at the k-th key; 26 neighbours at three distances
-    grid = lattice(10, spacing=0.04)
-    assert_same(knn(grid, grid, 27, backend="numba"), knn(grid, grid, 27, backend="brute"))
-
-
-@pytest.mark.parametrize("k", [1, 8])
-def test_numba_queries_other_than_references(k):
-    g = torch.Generator().manual_seed(1)
-    reference = room_surface(0.08, jitter=0.4)
-    inside = reference[torch.randint(0, reference.shape[0], (2000,), generator=g)] \
-        + 0.01 * torch.randn(2000, 3, generator=g)
-    far = torch.rand(50, 3, generator=g) * 30 - 10  # isolated queries: the kdtree path
-    query = torch.cat([inside, far, reference[:100]])
-    assert_same(knn(query, reference, k, backend="numba"),
-                knn(query, reference, k, backend="brute"))
-
-
 def test_numba_scenes_empty_scenes_and_k_above_scene_size():
     g = torch.Generator().manual_seed(3)
     a = room_surface(0.08, jitter=0.4, seed=3)
@@ -91,32 +63,6 @@ def test_numba_scenes_empty_scenes_and_k_above_scene_size():
                     backend="numba"),
                 knn(points, points, 8, query_offsets=po, reference_offsets=shifted,
                     backend="brute"))
-
-
-def test_numba_small_and_empty_inputs():
-    g = torch.Generator().manual_seed(2)
-    query = torch.rand(7, 3, generator=g)
-    reference = torch.rand(3, 3, generator=g)
-    for q, r, k in [(query, reference, 5), (query, reference[:1], 4), (query[:1], query[:1], 3),
-                    (query, reference, 1)]:
-        assert_same(knn(q, r, k, backend="numba"), knn(q, r, k, backend="brute"))
-    d, i = knn(query, reference[:0], 4, backend="numba")
-    assert bool((i == -1).all()) and bool(torch.isinf(d).all())
-    assert knn(query[:0], reference, 4, backend="numba")[0].shape == (0, 4)
-    same = torch.zeros(20, 3)  # all points identical: no extent
-    assert_same(knn(same, same, 8, backend="numba"), knn(same, same, 8, backend="brute"))
-    line = torch.zeros(200, 3)
-    line[:, 0] = torch.arange(200) * 0.02  # one-dimensional cloud
-    assert_same(knn(line, line, 8, backend="numba"), knn(line, line, 8, backend="brute"))
-
-
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_numba_far_from_origin(dtype):
-    # a room 10 km from the origin (float32: 1 mm resolution there)
-    points = room_surface(0.08, jitter=0.3).to(torch.float64) + torch.tensor(
-        [10000.0, -7000.0, 250.0], dtype=torch.float64)
-    points = points.to(dtype)
-    assert_same(knn(points, points, 8, backend="numba"), knn(points, points, 8, backend="brute"))
 
 
 def test_numba_hashed_cells(monkeypatch):

@@ -22,16 +22,14 @@ import torch
 pytest.importorskip("transformers")
 
 from odinseg.errors import InputError  # noqa: E402
-from odinseg.geometry import segment_mean  # noqa: E402
 from odinseg.model import convert  # noqa: E402
 from odinseg.model.batch import SceneBatch  # noqa: E402
-from odinseg.model.mask_decoder import DecoderLevel3D, MaskTargets3D  # noqa: E402
 from odinseg.model.odin import ODIN  # noqa: E402
 from odinseg.model.open_vocab import encode_classes, open_vocab_config  # noqa: E402
 from odinseg.model.presets import odin_tiny  # noqa: E402
 from odinseg.model.text import build_prompt, official_clean_name  # noqa: E402
 from tests.test_official_parity import FIXTURE as SCENE_FIXTURE  # noqa: E402
-from tests.test_official_parity import LEVELS, _load, assert_matches  # noqa: E402
+from tests.test_official_parity import _load, assert_matches, decoder_inputs  # noqa: E402
 
 FIXTURES = Path(__file__).parent / "fixtures"
 FIXTURE = FIXTURES / "odin_official_open_vocab.safetensors"
@@ -123,17 +121,7 @@ def test_the_prompt_and_token_map_are_odins(official, ours):
 def test_3d_class_and_mask_logits_match(official, ours):
     tensors, meta = official
     model, levels = ours
-    decoder_levels = []
-    for name, stride in LEVELS.items():
-        level = levels[stride]
-        maps = tensors[f"decoder.input_{name}"]
-        decoder_levels.append(DecoderLevel3D(
-            feats=level.pool(level.maps_to_rows(maps)), xyz=level.voxel_xyz, offsets=level.voxel_offsets,
-            pixel_xyz=level.pixel_xyz, pixel_to_voxel=level.pixel_to_voxel, pixel_offsets=level.pixel_offsets))
-    segments = tensors["decoder.target_segments"]
-    voxel_xyz = tensors["decoder.target_xyz"]
-    targets = MaskTargets3D(token_feats=[segment_mean(tensors["decoder.target_features"], segments)[0]],
-                            voxel_to_token=[segments], voxel_xyz=voxel_xyz, voxel_offsets=torch.tensor([0, len(voxel_xyz)]))
+    decoder_levels, targets = decoder_inputs(tensors, levels)
     for name, names in prompts(meta).items():
         with torch.no_grad():
             class_logits, mask_logits = model.mask_decoder.forward_3d(decoder_levels, targets,

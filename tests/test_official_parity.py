@@ -161,10 +161,9 @@ def test_decoder_position_encoding_matches(official, ours):
         assert_matches(per_voxel[level.pixel_to_voxel], tensors[f"pe_{name}.pixel"], name)
 
 
-def test_mask_decoder_matches(official, ours):
-    """Our 3D decoder on the same voxel levels and targets reproduces every official output."""
-    tensors, _ = official
-    model, levels, _ = ours
+def decoder_inputs(tensors: dict, levels: dict) -> tuple[list[DecoderLevel3D], MaskTargets3D]:
+    """The official decoder's inputs as ours: its per-level maps pooled on our voxel levels, and
+    its target features averaged over its segments."""
     decoder_levels = []
     for name, stride in LEVELS.items():
         level = levels[stride]
@@ -177,6 +176,15 @@ def test_mask_decoder_matches(official, ours):
     targets = MaskTargets3D(token_feats=[segment_mean(tensors["decoder.target_features"], segments)[0]],
                             voxel_to_token=[segments], voxel_xyz=voxel_xyz,
                             voxel_offsets=torch.tensor([0, len(voxel_xyz)]))
+    return decoder_levels, targets
+
+
+def test_mask_decoder_matches(official, ours):
+    """Our 3D decoder on the same voxel levels and targets reproduces every official output."""
+    tensors, _ = official
+    model, levels, _ = ours
+    decoder_levels, targets = decoder_inputs(tensors, levels)
+    segments = tensors["decoder.target_segments"]
     with torch.no_grad():
         class_logits, mask_logits = model.mask_decoder.forward_3d(decoder_levels, targets)
     assert class_logits.shape == tensors["decoder.class_logits"].shape == (4, 1, 6, 6)
