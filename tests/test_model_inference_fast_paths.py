@@ -91,6 +91,7 @@ def test_backbone_channels_last_and_frozen_bn_at_user_size(monkeypatch):
             module.weight.uniform_(0.5, 1.5)
             module.bias.normal_(0, 0.1)
     image = torch.randn(1, 3, 480, 640)
+    monkeypatch.setattr(resnet, "CHANNELS_LAST", True)  # the option, off by default
     with torch.no_grad():
         fast = backbone(image)
         _use_references(monkeypatch)

@@ -269,8 +269,8 @@ def test_golden_outputs(model):
     assert out3d.mask_logits[0].shape == (4, 6, 12)
     assert out3d.point_to_token[0][:10].tolist() == [11, 0, 3, 0, 2, 4, 1, 4, 6, 4]
 
-    def check(values, expected):  # atol: channels-last convolutions sum in another order (4e-5 measured)
-        torch.testing.assert_close(values.flatten()[:len(expected)], torch.tensor(expected), atol=1e-4, rtol=1e-4)
+    def check(values, expected):
+        torch.testing.assert_close(values.flatten()[:len(expected)], torch.tensor(expected), atol=2e-5, rtol=1e-4)
 
     check(out3d.class_logits[-1, 0, :3], GOLDEN_3D_CLASS)
     check(out3d.mask_logits[0][-1, :2, :6], GOLDEN_3D_MASK)

@@ -42,11 +42,12 @@ def apply_stage_hook(stage_hook: StageHook, name: str, feat: torch.Tensor) -> to
     return out
 
 
-# The one place that picks the convolutions' layout: without gradients (inference), channels-last
-# (NHWC) input runs oneDNN's fast CPU kernels (R50 at 25 x 240x320, one thread: 1.25x), the same
-# sums up to float32 round-off, and the features come out channels-last too. Training keeps NCHW
-# (its backward in NHWC is unmeasured).
-CHANNELS_LAST = True
+# The one place that picks the convolutions' layout. True: without gradients (inference),
+# channels-last (NHWC) input runs oneDNN's fast CPU kernels (R50 backbone at 25 x 240x320, one
+# thread: about 1.5x) with the same sums up to float32 round-off, features channels-last too.
+# Off by default: through the interleaved 3D layers that round-off moved a 16 cm-shifted scene's
+# class logits by 1e-4 (8e-7 in NCHW), so it changes results; training always keeps NCHW.
+CHANNELS_LAST = False
 
 
 class FrozenBatchNorm2d(nn.Module):
