@@ -1,8 +1,8 @@
 """The inference fast paths compute the reference mathematics.
 
 Fast paths: the gathered deformable-attention sampler (``default_sampler`` without
-gradients), channels-last ResNet convolutions (``resnet.CHANNELS_LAST``) and frozen BN as one
-``addcmul``. References: grid_sample, contiguous (NCHW) convolutions, x * scale + shift. The
+gradients), frozen BN as one ``addcmul``, and the channels-last ResNet convolutions
+(``resnet.CHANNELS_LAST``, an option off by default; tested at 480x640). References: grid_sample, contiguous (NCHW) convolutions, x * scale + shift. The
 whole model (the small preset at its real widths, two views at 64x96) runs both ways in
 3D and 2D mode.
 """

@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import functools
 import importlib.util
 import operator
 import weakref
@@ -110,6 +111,7 @@ def fast_knn(enabled: bool = True) -> Iterator[None]:
         _FAST.reset(token)
 
 
+@functools.cache  # a module search (~60 us) on every knn call otherwise
 def numba_available() -> bool:
     """Whether the optional numba package (``pip install 'odinseg[fast]'``) is installed."""
     return importlib.util.find_spec("numba") is not None
