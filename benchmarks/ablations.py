@@ -143,13 +143,15 @@ def run_overrides(name: str, shared: tuple[str, ...] | list[str], seed: int, ste
                   device: str, pretrained_2d: str | None = None) -> list[str]:
     """Every override of variant ``name``'s run: the shared ones, then the variant's, then the
     seed, steps, device and the harness's own settings (it evaluates; no in-loop validation);
-    a ``"2d"`` variant starts from the checkpoint ``pretrained_2d`` (None: not known yet)."""
+    a ``"2d"`` variant starts from the 2D parts of the checkpoint ``pretrained_2d`` (None: not
+    known yet)."""
     own = PRETRAIN_2D_OVERRIDES if name == PRETRAIN_2D else variant(name).overrides
     overrides = [*shared, *own, f"train.seed={seed}", f"train.device={device}", "train.validate=false"]
     if steps is not None:
         overrides.append(f"train.max_steps={steps}")
     if name != PRETRAIN_2D and variant(name).init == "2d" and pretrained_2d is not None:
-        overrides.append(f"train.init_weights={pretrained_2d}")
+        # only the 2D parts: a start with trained 3D layers would favour the variants that keep them
+        overrides += [f"train.init_weights={pretrained_2d}", "train.init_2d_only=true"]
     return overrides
 
 

@@ -61,6 +61,7 @@ def test_grid_names_and_overrides():
         got = (model.fusion.mode, model.backbone.weights, model.freeze_backbone, config.data.prob_3d,
                config.train.init_weights or "")
         assert got == (mode, weights, frozen, prob_3d, init), name
+        assert config.train.init_2d_only == bool(init), name
         # every run shares the base recipe and differs only in its own switch
         assert (config.train.seed, config.train.max_steps, config.train.validate) == (7, 123, False)
         assert config.data.batch_size == 1 and model.backbone.name == "mobilenet_v2"

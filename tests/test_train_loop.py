@@ -163,3 +163,34 @@ def test_init_weights_copies_matching_tensors(tmp_path):
     (tmp_path / "bad.safetensors").write_bytes(b"garbage")
     with pytest.raises(InputError, match="not a readable safetensors file"):
         initialise_from(target, tmp_path / "bad.safetensors")
+
+
+def test_init_weights_2d_only_leaves_every_3d_layer_at_its_initialisation(tmp_path):
+    """A checkpoint with trained 3D layers as a 2D-pretrained start (the ablation grid's "2d"
+    variants): every tensor of ``three_d_modules()`` keeps the target's own initialisation,
+    every other tensor is the source's."""
+    import torch
+    from _train_fixtures import StandIn
+    from safetensors.torch import save_file
+    from test_model_odin import tiny_model
+
+    from odinseg.train.loop import initialise_from
+
+    source, target = tiny_model(seed=1), tiny_model(seed=2)
+    save_file({k: v.contiguous() for k, v in source.state_dict().items()}, str(tmp_path / "w.safetensors"))
+    before = {k: v.clone() for k, v in target.state_dict().items()}
+    three_d = {f"{prefix}.{name}" for prefix, module in target.named_modules()
+               if any(module is m for m in target.three_d_modules()) for name in module.state_dict()}
+    assert any(n.startswith("backbone_fusion.") for n in three_d)
+    assert any(n.startswith("decoder_fusion.") for n in three_d)
+    assert any(n.startswith("mask_decoder.pe_layer.") for n in three_d)
+    copied = initialise_from(target, tmp_path / "w.safetensors", only_2d=True)
+    after = target.state_dict()
+    assert copied == len(after) - len(three_d)
+    differs = {n for n in after if not torch.equal(before[n], source.state_dict()[n])}
+    for name, tensor in after.items():
+        expected = before[name] if name in three_d else source.state_dict()[name]
+        assert torch.equal(tensor, expected), name
+    assert three_d & differs, "the two seeds must differ in the 3D layers for the test to tell"
+    with pytest.raises(InputError, match="init_2d_only: StandIn names no 3D modules"):
+        initialise_from(StandIn(), tmp_path / "w.safetensors", only_2d=True)

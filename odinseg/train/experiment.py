@@ -54,6 +54,7 @@ class LoopConfig:
     validate: bool = True
     tensorboard: bool = True  # when the tensorboard package is installed
     init_weights: str = ""  # fresh runs: start from this checkpoint folder / .safetensors (by name)
+    init_2d_only: bool = False  # copy only init_weights' 2D parts (the 3D layers keep their initialisation)
     # > 0: keep an exponential moving average of the weights (odinseg.train.ema); checkpoints
     # then hold the average as their model (validation and export use it) and the raw weights
     # for resuming

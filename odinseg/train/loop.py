@@ -287,10 +287,12 @@ def plot_curves(metrics_path: Path, out_path: Path) -> Path | None:
     return out_path
 
 
-def initialise_from(model: torch.nn.Module, path: str | Path) -> int:
+def initialise_from(model: torch.nn.Module, path: str | Path, *, only_2d: bool = False) -> int:
     """Copy the weights of a checkpoint folder or ``.safetensors`` file whose names and shapes
     match ``model`` (e.g. 2D-pretrained weights into a model with new 3D layers); returns how
-    many tensors were copied. Nothing matching is an error."""
+    many tensors were copied. Nothing matching is an error. ``only_2d``: leave the modules only
+    3D mode uses (``three_d_modules()``: fusion layers, 3D position encoding) at their
+    initialisation, so a checkpoint with trained 3D layers gives a 2D-pretrained start."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
@@ -303,6 +305,13 @@ def initialise_from(model: torch.nn.Module, path: str | Path) -> int:
     except (SafetensorError, OSError) as error:
         raise InputError(f"train.init_weights {file}: not a readable safetensors file ({error})") from None
     own = model.state_dict()
+    if only_2d:
+        if not hasattr(model, "three_d_modules"):
+            raise InputError(f"train.init_2d_only: {type(model).__name__} names no 3D modules to leave out")
+        three_d = {id(module) for module in model.three_d_modules()}
+        kept_3d = {f"{prefix}.{name}" for prefix, module in model.named_modules() if id(module) in three_d
+                   for name in module.state_dict()}
+        own = {name: tensor for name, tensor in own.items() if name not in kept_3d}
     matching = {name: tensor for name, tensor in weights.items()
                 if name in own and tuple(tensor.shape) == tuple(own[name].shape)}
     if not matching:
@@ -450,7 +459,7 @@ class Trainer:
         self.resumed_from = ckpt.latest_checkpoint(run_dir) if resume else None
         self.last_checkpoint = self.resumed_from
         if self.resumed_from is None and loop.init_weights:
-            loaded_names = initialise_from(self.model, loop.init_weights)
+            loaded_names = initialise_from(self.model, loop.init_weights, only_2d=loop.init_2d_only)
             log.info("initialised %d tensors from %s", loaded_names, loop.init_weights)
         self._loaded = self._restore(config) if self.resumed_from is not None else None
         if context.is_main:
