@@ -304,7 +304,7 @@ def initialise_from(model: torch.nn.Module, path: str | Path, *, only_2d: bool =
         weights = load_file(str(file))
     except (SafetensorError, OSError) as error:
         raise InputError(f"train.init_weights {file}: not a readable safetensors file ({error})") from None
-    own = model.state_dict()
+    own, kept_3d = model.state_dict(), set()
     if only_2d:
         if not hasattr(model, "three_d_modules"):
             raise InputError(f"train.init_2d_only: {type(model).__name__} names no 3D modules to leave out")
@@ -316,7 +316,10 @@ def initialise_from(model: torch.nn.Module, path: str | Path, *, only_2d: bool =
                 if name in own and tuple(tensor.shape) == tuple(own[name].shape)}
     if not matching:
         raise InputError(f"train.init_weights {file}: no tensor matches this model by name and shape")
-    skipped = sorted(set(weights) - set(matching))
+    skipped = sorted(set(weights) - set(matching) - kept_3d)
+    if kept_3d:
+        log.info("init_weights: %d tensors of the 3D layers keep their initialisation (train.init_2d_only)",
+                 len(kept_3d & set(weights)))
     missing = sorted(set(own) - set(matching))
     if skipped:
         log.warning("init_weights: %d tensors do not fit the model (e.g. %s)", len(skipped), skipped[0])
