@@ -169,17 +169,6 @@ def _gap(offset, below, above):
 
 
 @_compile(inline="always")
-def _reach(worst, h, margin):
-    """Squared distance in cells beyond which every reference has a key above ``worst``
-    (inf while the k-best list is not full). The bounds lose a rounding margin and a 1e-12
-    relative slack: keys and cell coordinates are within a few ulps of the exact values."""
-    if worst == np.inf:
-        return np.inf
-    reach = (np.sqrt(worst) * (1 + _SLACK) + margin) / h
-    return reach * reach * (1 + _SLACK)
-
-
-@_compile(inline="always")
 def _run(key, dense, table, hash_keys, hash_cells):
     """(first, last) positions in the sorted references of the cell with linear ``key``:
     table = prefix counts by key (dense) or run starts by cell number (hashed)."""
@@ -216,14 +205,35 @@ def _counting_sort(keys, size):
     return order, table
 
 
-def _block_offsets() -> np.ndarray:
-    """The 27 cell offsets of a 3x3x3 block [27,3], the query's own cell first, then the
-    faces, edges and corners: near cells first shrink the k-th key early."""
+def _near_first_offsets() -> np.ndarray:
+    """The 27 cell offsets of a 3x3x3 block [27,3] in near-side coordinates (per axis +1:
+    towards the face of its own cell nearest to the query, -1: away from it), by expected
+    squared gap (1/12 of a cell side squared a near step, 7/12 a far step, for a query
+    uniform in its half of the cell): near cells first shrink the k-th key early."""
     grid = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    return grid[np.argsort(np.abs(grid).sum(1), kind="stable")]
+    expected = 7 * (grid == -1).sum(1) + (grid == 1).sum(1)
+    return grid[np.argsort(expected, kind="stable")]
 
 
-_BLOCK = _block_offsets()
+_NEAR_FIRST = _near_first_offsets()
+
+
+@_compile(inline="always")
+def _lower_sq(gap, h, margin):
+    """Lower bound in metres, squared, of a gap of ``gap`` cells along one axis: the cell
+    coordinates are within ``margin`` / h of the exact ones."""
+    metres = max(gap * h - margin, 0.0)
+    return metres * metres
+
+
+@_compile
+def _extend_box(points, low, high):
+    """low / high [3] lowered / raised to the per-axis minimum / maximum of points [n,3]
+    (one pass: numpy's axis-0 reductions of an [n,3] array are strided)."""
+    for i in range(points.shape[0]):
+        for a in range(3):
+            low[a] = min(low[a], points[i, a])
+            high[a] = max(high[a], points[i, a])
 
 
 @_compile
@@ -259,90 +269,101 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
         largest_cell = max(largest_cell, table[c + 1] - table[c])
     buffer = np.empty(largest_cell)
     # Queries grouped by cell, each group looking its block up once: inside the references'
-    # box by key (dense) or first appearance (hashed); queries outside it one by one.
+    # box by key (dense) or first appearance (hashed); queries outside it one by one. The
+    # queries' coordinates and cells are gathered in that order (one pass of scattered reads
+    # instead of one per query inside the search).
     if same:
-        q_cell = ref_cell
-        inside = np.ones(m, np.bool_)
+        q_order = rows
+        qxs, qys, qzs = xs, ys, zs
+        q_cell = ref_cell[rows]
+        groups = np.empty(n + 1, np.int64)
+        inside_count = n
     else:
-        q_cell = np.empty((m, 3), np.int64)
+        q_cell_of = np.empty((m, 3), np.int64)
         inside = np.empty(m, np.bool_)
         for i in range(m):
             for a in range(3):
-                q_cell[i, a] = _cell_of(query[i, a], low[a], h)[1]
-            inside[i] = (q_cell[i, 0] <= top[0]) and (q_cell[i, 1] <= top[1]) \
-                and (q_cell[i, 2] <= top[2])
-    picked = np.flatnonzero(inside)
-    outside = np.flatnonzero(~inside)
-    if same and dense:
-        q_order = rows
-    else:
-        q_key = (q_cell[picked, 0] * dims_y + q_cell[picked, 1]) * dims_z + q_cell[picked, 2]
+                q_cell_of[i, a] = _cell_of(query[i, a], low[a], h)[1]
+            inside[i] = (q_cell_of[i, 0] <= top[0]) and (q_cell_of[i, 1] <= top[1]) \
+                and (q_cell_of[i, 2] <= top[2])
+        picked = np.flatnonzero(inside)
+        outside = np.flatnonzero(~inside)
+        inside_count = picked.shape[0]
+        q_key = (q_cell_of[picked, 0] * dims_y + q_cell_of[picked, 1]) * dims_z \
+            + q_cell_of[picked, 2]
         if dense:
             local, _ = _counting_sort(q_key, cells)
         else:
-            _, _, _, local = _bucket(q_cell[picked, 0], q_cell[picked, 1],
-                                              q_cell[picked, 2], dims_y, dims_z)
+            _, _, _, local = _bucket(q_cell_of[picked, 0], q_cell_of[picked, 1],
+                                     q_cell_of[picked, 2], dims_y, dims_z)
         q_order = np.concatenate((picked[local], outside))
+        qxs, qys, qzs = query[q_order, 0], query[q_order, 1], query[q_order, 2]
+        q_cell = q_cell_of[q_order]
+        groups = np.empty(m + 1, np.int64)
     # group boundaries: where the cell changes, then one group per outside query
-    bounds = [0]
-    for i in range(1, picked.shape[0]):
-        a, b = q_order[i - 1], q_order[i]
-        if q_cell[a, 0] != q_cell[b, 0] or q_cell[a, 1] != q_cell[b, 1] \
-                or q_cell[a, 2] != q_cell[b, 2]:
-            bounds.append(i)
-    for i in range(picked.shape[0], m + 1):
-        bounds.append(i)
-    q_starts = np.array(bounds)
-    block = _BLOCK
+    groups[0] = 0
+    num_groups = 0
+    for i in range(1, inside_count):
+        if q_cell[i - 1, 0] != q_cell[i, 0] or q_cell[i - 1, 1] != q_cell[i, 1] \
+                or q_cell[i - 1, 2] != q_cell[i, 2]:
+            num_groups += 1
+            groups[num_groups] = i
+    for i in range(max(inside_count, 1), m + 1):
+        num_groups += 1
+        groups[num_groups] = i
+    near_first = _NEAR_FIRST
     block_first = np.empty(27, np.int64)
     block_last = np.empty(27, np.int64)
     best_key = np.empty(k)
     best_row = np.empty(k, np.int64)
     below = np.empty(3)
     above = np.empty(3)
-    gap_sq = np.empty((3, 3))
-    for group in range(q_starts.shape[0] - 1):
-        head = q_order[q_starts[group]]
-        gx, gy, gz = q_cell[head, 0], q_cell[head, 1], q_cell[head, 2]
-        for o in range(27):
-            x, y, z = gx + block[o, 0], gy + block[o, 1], gz + block[o, 2]
-            block_first[o] = 0
-            block_last[o] = 0
-            if 0 <= x <= top[0] and 0 <= y <= top[1] and 0 <= z <= top[2]:
-                block_first[o], block_last[o] = _run((x * dims_y + y) * dims_z + z, dense,
-                                                     table, hash_keys, hash_cells)
-        for member in range(q_starts[group], q_starts[group + 1]):
-            q = q_order[member]
-            qx, qy, qz = query[q, 0], query[q, 1], query[q, 2]
-            for a in range(3):
-                u, c = _cell_of(query[q, a], low[a], h)
+    side = np.empty(3, np.int64)  # per axis the neighbour cell nearest to the query: -1 / +1
+    lower = np.zeros((3, 3))  # per axis the squared gaps to its far, own and near neighbour
+    keep = 1.0 - _SLACK  # keys are within a few ulps of the exact squared distances
+    for group in range(num_groups):
+        gx, gy, gz = q_cell[groups[group], 0], q_cell[groups[group], 1], q_cell[groups[group], 2]
+        block_first[:] = 0
+        block_last[:] = 0
+        for column in range(9):  # block index o = column * 3 + dz + 1
+            x, y = gx + column // 3 - 1, gy + column % 3 - 1
+            if x < 0 or x > top[0] or y < 0 or y > top[1]:
+                continue
+            for dz in range(max(-gz, -1), min(top[2] - gz, 1) + 1):
+                block_first[column * 3 + dz + 1], block_last[column * 3 + dz + 1] = _run(
+                    (x * dims_y + y) * dims_z + gz + dz, dense, table, hash_keys, hash_cells)
+        for p in range(groups[group], groups[group + 1]):
+            qx, qy, qz = qxs[p], qys[p], qzs[p]
+            near = 1.0  # cells to the nearest face of its own cell
+            for a, coordinate in enumerate((qx, qy, qz)):
+                u, c = _cell_of(coordinate, low[a], h)
                 below[a] = u - c
                 above[a] = 1.0 - below[a]
-            for a in range(3):  # squared gaps to the cells at offset -1, 0, +1 per axis
-                gap_sq[a, 0] = below[a] * below[a]
-                gap_sq[a, 1] = 0.0
-                gap_sq[a, 2] = above[a] * above[a]
+                side[a] = 1 if above[a] < below[a] else -1
+                near = min(near, below[a], above[a])
+                lower[a, 0] = _lower_sq(max(below[a], above[a]), h, margin)
+                lower[a, 2] = _lower_sq(min(below[a], above[a]), h, margin)
             best_key[:] = np.inf
             best_row[:] = _NONE
             filled = 0
-            reach = np.inf
             accounted = 0  # references scanned or proven farther than the k-th key
-            for o in range(27):
+            for i in range(27):
+                tx, ty, tz = near_first[i, 0], near_first[i, 1], near_first[i, 2]
+                o = (tx * side[0] + 1) * 9 + (ty * side[1] + 1) * 3 + tz * side[2] + 1
                 count = block_last[o] - block_first[o]
                 if count == 0:
                     continue
                 accounted += count
-                if gap_sq[0, block[o, 0] + 1] + gap_sq[1, block[o, 1] + 1] \
-                        + gap_sq[2, block[o, 2] + 1] > reach:
+                if (lower[0, tx + 1] + lower[1, ty + 1] + lower[2, tz + 1]) * keep \
+                        > best_key[k - 1]:
                     continue
                 filled = _scan(block_first[o], block_last[o], xs, ys, zs, rows, qx, qy, qz,
                                best_key, best_row, filled, buffer)
-                reach = _reach(best_key[k - 1], h, margin)
-            near = min(below.min(), above.min())  # cells to the nearest face of its own cell
             radius = 1
+            done = False
             while True:
-                if accounted == n or (near + radius) ** 2 > reach:
-                    proven[q] = True
+                if accounted == n or best_key[k - 1] < _lower_sq(near + radius, h, margin) * keep:
+                    done = True
                     break
                 radius += 1
                 if radius > MAX_RING:
@@ -350,9 +371,9 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
                 # the ring of cells at Chebyshev distance ``radius`` from the query's cell
                 for x in range(max(gx - radius, 0), min(gx + radius, top[0]) + 1):
                     x_face = x == gx - radius or x == gx + radius
-                    gap_x = _gap(x - gx, below[0], above[0])
+                    gap_x = _lower_sq(_gap(x - gx, below[0], above[0]), h, margin)
                     for y in range(max(gy - radius, 0), min(gy + radius, top[1]) + 1):
-                        gap_y = _gap(y - gy, below[1], above[1])
+                        gap_y = _lower_sq(_gap(y - gy, below[1], above[1]), h, margin)
                         if x_face or y == gy - radius or y == gy + radius:
                             z_first, z_last, z_step = (max(gz - radius, 0),
                                                        min(gz + radius, top[2]), 1)
@@ -366,13 +387,14 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
                             if first == last:
                                 continue
                             accounted += last - first
-                            gap_z = _gap(z - gz, below[2], above[2])
-                            if gap_x * gap_x + gap_y * gap_y + gap_z * gap_z > reach:
+                            gap_z = _lower_sq(_gap(z - gz, below[2], above[2]), h, margin)
+                            if (gap_x + gap_y + gap_z) * keep > best_key[k - 1]:
                                 continue
                             filled = _scan(first, last, xs, ys, zs, rows, qx, qy, qz,
                                            best_key, best_row, filled, buffer)
-                            reach = _reach(best_key[k - 1], h, margin)
-            if proven[q]:
+            if done:
+                q = q_order[p]
+                proven[q] = True
                 for j in range(k):
                     missing = best_row[j] == _NONE
                     out_keys[q, j] = np.inf if missing else best_key[j]
@@ -399,8 +421,10 @@ def numba_knn(query: np.ndarray, reference: np.ndarray, k: int, q_bounds: list[i
             continue
         q_part, r_part = query[q0:q1], reference[r0:r1]
         same = query is reference and q0 == r0 and q1 == r1
-        low = r_part.min(0) if same else np.minimum(q_part.min(0), r_part.min(0))
-        high = r_part.max(0) if same else np.maximum(q_part.max(0), r_part.max(0))
+        low, high = np.full(3, np.inf), np.full(3, -np.inf)
+        _extend_box(r_part, low, high)
+        if not same:
+            _extend_box(q_part, low, high)
         extent = float((high - low).max())
         if not extent > 0:  # every point identical: one cell
             extent = 1.0
