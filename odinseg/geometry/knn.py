@@ -501,7 +501,8 @@ def knn_named(
     """``knn`` whose error messages call the four inputs by the caller's ``names``."""
     q_name, r_name, qo_name, ro_name = names
     _check_points(q_name, query)
-    _check_points(r_name, reference)
+    if reference is not query:  # a self-search checks its points once
+        _check_points(r_name, reference)
     if query.device != reference.device:
         raise InputError(f"{r_name}: expected device {query.device}, got {reference.device}")
     k = _positive_int("k", k)
