@@ -13,15 +13,21 @@ contiguous run), or, when the grid has more than TABLE_CELLS_PER_POINT cells a p
 TABLE_CELLS), bucketed by an open-addressing hash table of the occupied cells (O(N) memory
 for any extent, slower lookups). Within a cell, rows ascend.
 
-Search. Queries are grouped by cell; each group looks up the 3x3x3 cells around its cell
-once, and each of its queries keeps a k-best list ordered by (key, row) while it scans them,
-its own cell first, then faces, edges and corners, skipping a cell whose distance from the
-query is beyond the current k-th key. A query is proven when its k-th key is below the
-squared distance from the query to the outside of the cells read so far (a rounding margin
-and a 1e-12 relative slack included, as in ``knn_grid``), or when they hold its whole
-scene; otherwise it reads the next ring of cells (5^3, 7^3, 9^3 blocks). Queries still
-unproven after ``MAX_RING`` (isolated points, very uneven density) are returned as
-``left`` for the caller's kdtree path, so the result is exact for every input. One thread.
+Search. Queries are grouped by cell; each group reads the 3x3x3 cells around its cell once
+(three consecutive runs per z column), and each of its queries keeps an ordered (key, row)
+k-best list while it scans them in near-side-first order (its own cell, then the faces,
+edges and corner on the side of the faces nearest to it, then the far side), skipping a
+cell whose squared distance from the query is beyond the current k-th key (all bounds in
+squared metres: no square root per cell). The list starts from a bound: the largest key,
+from this query, of the k rows of the previous query of the scene (k rows within it exist),
+so only references within it are ever inserted; if fewer than k are found within it
+(rounding at the bound, or the rows lie outside the block), the query is searched again
+without it. A query is proven when its k-th key is below the squared distance from the
+query to the outside of the cells read so far (a rounding margin and a 1e-12 relative slack
+included, as in ``knn_grid``), or when they hold its whole scene; otherwise it reads the
+next ring of cells (5^3, 7^3, 9^3 blocks). Queries still unproven after ``MAX_RING``
+(isolated points, very uneven density) are returned as ``left`` for the caller's kdtree
+path, so the result is exact for every input. One thread.
 """
 
 from __future__ import annotations
@@ -322,7 +328,7 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
     block_last = np.empty(27, np.int64)
     best_key = np.empty(k)
     best_position = np.empty(k, np.int64)
-    seed_position = np.empty(k, np.int64)  # the previous query's k (when it found k)
+    seed_position = np.empty(k, np.int64)  # the previous query's k neighbours
     seeded = False
     below = np.empty(3)
     above = np.empty(3)
