@@ -18,16 +18,12 @@ Search. Queries are grouped by cell; each group reads the 3x3x3 cells around its
 k-best list while it scans them in near-side-first order (its own cell, then the faces,
 edges and corner on the side of the faces nearest to it, then the far side), skipping a
 cell whose squared distance from the query is beyond the current k-th key (all bounds in
-squared metres: no square root per cell). The list starts from a bound: the largest key,
-from this query, of the k rows of the previous query of the scene (k rows within it exist),
-so only references within it are ever inserted; if fewer than k are found within it
-(rounding at the bound, or the rows lie outside the block), the query is searched again
-without it. A query is proven when its k-th key is below the squared distance from the
-query to the outside of the cells read so far (a rounding margin and a 1e-12 relative slack
-included, as in ``knn_grid``), or when they hold its whole scene; otherwise it reads the
-next ring of cells (5^3, 7^3, 9^3 blocks). Queries still unproven after ``MAX_RING``
-(isolated points, very uneven density) are returned as ``left`` for the caller's kdtree
-path, so the result is exact for every input. One thread.
+squared metres: no square root per cell). A query is proven when its k-th key is below the
+squared distance from the query to the outside of the cells read so far (a rounding margin
+and a 1e-12 relative slack included, as in ``knn_grid``), or when they hold its whole scene;
+otherwise it reads the next ring of cells (5^3, 7^3, 9^3 blocks). Queries still unproven
+after ``MAX_RING`` (isolated points, very uneven density) are returned as ``left`` for the
+caller's kdtree path, so the result is exact for every input. One thread.
 """
 
 from __future__ import annotations
@@ -129,16 +125,9 @@ def _find(table_keys, table_cells, key):
 
 
 @_compile(inline="always")
-def _row(rows, position):
-    """The reference row at a sorted position; _NONE for an empty slot."""
-    return _NONE if position == _NONE else rows[position]
-
-
-@_compile(inline="always")
-def _scan(first, last, xs, ys, zs, rows, qx, qy, qz, best_key, best_position, buffer):
-    """Insert the sorted references first..last-1 into the k-best lists of keys and sorted
-    positions, ordered by (key, row) (empty slots: a threshold key and position _NONE,
-    after every real row of that key)."""
+def _scan(first, last, xs, ys, zs, rows, qx, qy, qz, best_key, best_row, filled, buffer):
+    """Insert the sorted references first..last-1 into the (key, row) k-best lists, of
+    which ``filled`` slots are taken; returns the new count."""
     k = best_key.shape[0]
     count = last - first
     for j in range(count):  # keys first (a loop without branches: vectorised)
@@ -148,25 +137,26 @@ def _scan(first, last, xs, ys, zs, rows, qx, qy, qz, best_key, best_position, bu
         buffer[j] = dx * dx + dy * dy + dz * dz  # the module's key, in its order
     for j in range(count):
         key = buffer[j]
-        worst = best_key[k - 1]
-        if key > worst:
-            continue
-        position = first + j
-        row = rows[position]
-        if key == worst and row > _row(rows, best_position[k - 1]):
-            continue
-        slot = k - 1
+        row = rows[first + j]
+        if filled < k:
+            slot = filled
+            filled += 1
+        else:
+            worst = best_key[k - 1]
+            if key > worst or (key == worst and row > best_row[k - 1]):
+                continue
+            slot = k - 1
         while slot > 0 and best_key[slot - 1] > key:
             best_key[slot] = best_key[slot - 1]
-            best_position[slot] = best_position[slot - 1]
+            best_row[slot] = best_row[slot - 1]
             slot -= 1
-        while slot > 0 and best_key[slot - 1] == key \
-                and _row(rows, best_position[slot - 1]) > row:  # ties
+        while slot > 0 and best_key[slot - 1] == key and best_row[slot - 1] > row:  # ties
             best_key[slot] = best_key[slot - 1]
-            best_position[slot] = best_position[slot - 1]
+            best_row[slot] = best_row[slot - 1]
             slot -= 1
         best_key[slot] = key
-        best_position[slot] = position
+        best_row[slot] = row
+    return filled
 
 
 @_compile(inline="always")
@@ -327,9 +317,7 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
     block_first = np.empty(27, np.int64)
     block_last = np.empty(27, np.int64)
     best_key = np.empty(k)
-    best_position = np.empty(k, np.int64)
-    seed_position = np.empty(k, np.int64)  # the previous query's k neighbours
-    seeded = False
+    best_row = np.empty(k, np.int64)
     below = np.empty(3)
     above = np.empty(3)
     side = np.empty(3, np.int64)  # per axis the neighbour cell nearest to the query: -1 / +1
@@ -357,38 +345,22 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
                 near = min(near, below[a], above[a])
                 lower[a, 0] = _lower_sq(max(below[a], above[a]), h, margin)
                 lower[a, 2] = _lower_sq(min(below[a], above[a]), h, margin)
-            # The previous query's k rows bound this one's k-th key (their largest key from
-            # here): references beyond it are skipped from the start. Empty slots hold that
-            # bound; if one is left (rounding at the bound), the query is searched again
-            # without it.
-            threshold = np.inf
-            if seeded:
-                threshold = 0.0
-                for j in range(k):
-                    r = seed_position[j]
-                    dx = xs[r] - qx
-                    dy = ys[r] - qy
-                    dz = zs[r] - qz
-                    threshold = max(threshold, dx * dx + dy * dy + dz * dz)
-            while True:
-                best_key[:] = threshold
-                best_position[:] = _NONE
-                accounted = 0  # references scanned or proven farther than the k-th key
-                for i in range(27):
-                    tx, ty, tz = near_first[i, 0], near_first[i, 1], near_first[i, 2]
-                    o = (tx * side[0] + 1) * 9 + (ty * side[1] + 1) * 3 + tz * side[2] + 1
-                    count = block_last[o] - block_first[o]
-                    if count == 0:
-                        continue
-                    accounted += count
-                    if (lower[0, tx + 1] + lower[1, ty + 1] + lower[2, tz + 1]) * keep \
-                            > best_key[k - 1]:
-                        continue
-                    _scan(block_first[o], block_last[o], xs, ys, zs, rows, qx, qy, qz,
-                          best_key, best_position, buffer)
-                if threshold == np.inf or best_position[k - 1] != _NONE:
-                    break
-                threshold = np.inf
+            best_key[:] = np.inf
+            best_row[:] = _NONE
+            filled = 0
+            accounted = 0  # references scanned or proven farther than the k-th key
+            for i in range(27):
+                tx, ty, tz = near_first[i, 0], near_first[i, 1], near_first[i, 2]
+                o = (tx * side[0] + 1) * 9 + (ty * side[1] + 1) * 3 + tz * side[2] + 1
+                count = block_last[o] - block_first[o]
+                if count == 0:
+                    continue
+                accounted += count
+                if (lower[0, tx + 1] + lower[1, ty + 1] + lower[2, tz + 1]) * keep \
+                        > best_key[k - 1]:
+                    continue
+                filled = _scan(block_first[o], block_last[o], xs, ys, zs, rows, qx, qy, qz,
+                               best_key, best_row, filled, buffer)
             radius = 1
             done = False
             while True:
@@ -420,17 +392,15 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
                             gap_z = _lower_sq(_gap(z - gz, below[2], above[2]), h, margin)
                             if (gap_x + gap_y + gap_z) * keep > best_key[k - 1]:
                                 continue
-                            _scan(first, last, xs, ys, zs, rows, qx, qy, qz, best_key,
-                                  best_position, buffer)
-            seeded = best_position[k - 1] != _NONE
-            seed_position[:] = best_position
+                            filled = _scan(first, last, xs, ys, zs, rows, qx, qy, qz,
+                                           best_key, best_row, filled, buffer)
             if done:
                 q = q_order[p]
                 proven[q] = True
                 for j in range(k):
-                    missing = best_position[j] == _NONE
+                    missing = best_row[j] == _NONE
                     out_keys[q, j] = np.inf if missing else best_key[j]
-                    out_rows[q, j] = -1 if missing else rows[best_position[j]] + row_offset
+                    out_rows[q, j] = -1 if missing else best_row[j] + row_offset
 
 
 def numba_knn(query: np.ndarray, reference: np.ndarray, k: int, q_bounds: list[int],
