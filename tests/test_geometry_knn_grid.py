@@ -116,6 +116,18 @@ def test_cell_backend_ties_by_index_on_lattice_and_copies(backend):
 
 
 @pytest.mark.parametrize("backend", CELL_BACKENDS)
+@pytest.mark.parametrize("name", ["surface", "voxel_means", "lattice_with_copies", "clustered"])
+def test_cell_backend_mirrored_cloud(backend, name):
+    # negating an axis is exact, so every key keeps its bits: the same neighbours and
+    # distances, while the cells, their origin and each query's near side all change
+    points = clouds()[name]
+    expected = knn(points, points, 8, backend="brute")
+    for flip in ([-1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, -1.0, -1.0]):
+        mirrored = points * torch.tensor(flip, dtype=points.dtype)
+        assert_same(knn(mirrored, mirrored, 8, backend=backend), expected)
+
+
+@pytest.mark.parametrize("backend", CELL_BACKENDS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_cell_backend_far_from_origin(backend, dtype):
     # a room 10 km from the origin, 2 cm voxel centres (float32: 1 mm resolution there)
