@@ -74,6 +74,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--registration-border", action="store_true",
                         help="no depth in the bands at the frame's edges, as Kinect depth registered to colour "
                              "(measured on the real frames in tests/fixtures; default off)")
+    parser.add_argument("--surface-detail", action="store_true",
+                        help="procedural surface detail: tiled, planked or speckled floors, books on shelves, "
+                             "papers on desks, tables and counters, skirting boards, smooth light variation over "
+                             "the room (colour only; default off)")
+    parser.add_argument("--motion-blur", type=float, default=0.0, metavar="E",
+                        help="motion blur along the camera's path: the shutter is open for the share E of the "
+                             "step between consecutive poses (0.02: about 13 ms at ScanNet's 1.5 exported frames "
+                             "per second; default 0, off)")
+    parser.add_argument("--vignetting", type=float, default=0.0, metavar="V",
+                        help="lens vignetting: the share V of the light lost at the image corners (default 0, off)")
+    parser.add_argument("--saturation", type=float, default=1.0, metavar="S",
+                        help="saturation gain of the camera's colour processing (default 1, off)")
+    parser.add_argument("--color-cast", type=float, default=0.0, metavar="C",
+                        help="per-scene colour cast of imperfect auto white balance, mostly warm, strength C "
+                             "(log gain up to C on red and -C on blue; default 0, off)")
+    parser.add_argument("--jpeg-quality", type=int, default=0, metavar="Q",
+                        help="JPEG-compress every colour frame at quality Q (1-100) before it is stored, even as "
+                             "png (default 0, off)")
     parser.add_argument("--stats", action="store_true",
                         help="also write DIR/synth_stats.json with each scene's calibration numbers")
     parser.add_argument("--overwrite", action="store_true", help="replace scene folders that exist")
@@ -97,6 +115,11 @@ def config_from_args(args: argparse.Namespace):
     sensor.projector_baseline_m = shadow
     if getattr(args, "registration_border", False):
         sensor.registration_border = KINECT_REGISTRATION_BORDER
+    sensor.motion_blur = float(getattr(args, "motion_blur", 0.0))
+    sensor.vignetting = float(getattr(args, "vignetting", 0.0))
+    sensor.saturation = float(getattr(args, "saturation", 1.0))
+    sensor.color_cast = float(getattr(args, "color_cast", 0.0))
+    sensor.jpeg_quality = int(getattr(args, "jpeg_quality", 0))
     from odinseg.data.synthetic.apartment import ApartmentConfig
 
     family = getattr(args, "family", "room")
@@ -115,7 +138,7 @@ def config_from_args(args: argparse.Namespace):
     config = SynthConfig(num_frames=frames, height=args.height, width=args.width,
                          frame_stride=args.frame_stride, point_spacing=args.spacing,
                          layout=layout, sensor=sensor, family=family, fov=getattr(args, "fov", None),
-                         apartment=apartment)
+                         apartment=apartment, surface_detail=bool(getattr(args, "surface_detail", False)))
     config.validate()
     return config
 

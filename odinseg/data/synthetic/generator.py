@@ -13,15 +13,20 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from odinseg.data.synthetic.apartment import ApartmentConfig, generate_apartment, sweep_trajectory
+from odinseg.data.synthetic.detail import add_surface_detail
 from odinseg.data.synthetic.layout import Layout, LayoutConfig, balanced_room_type, generate_layout
 from odinseg.data.synthetic.pointcloud import build_point_cloud
 from odinseg.data.synthetic.render import render_view
 from odinseg.data.synthetic.sensor import (
     SensorConfig,
+    color_cast,
     frame_gains,
+    jpeg_round_trip,
+    motion_blur,
     perturb_poses,
     sensor_color,
     sensor_depth,
+    vignette,
 )
 from odinseg.data.synthetic.trajectory import TrajectoryConfig, handheld_trajectory
 from odinseg.errors import InputError
@@ -56,6 +61,9 @@ class SynthConfig:
     # the family's default (room: ScanNet's intrinsics exactly, apartment: APARTMENT_FOV)
     fov: float | None = None
     apartment: ApartmentConfig = field(default_factory=ApartmentConfig)
+    # procedural surface detail (tiles, planks, carpet, books, papers, skirting boards) and a
+    # smooth illumination field (odinseg.data.synthetic.detail); colour only, off by default
+    surface_detail: bool = False
 
     def horizontal_fov(self) -> float | None:
         """The field of view the views are rendered with (None: ScanNet's intrinsics)."""
@@ -86,6 +94,19 @@ class SynthConfig:
             raise InputError(f"fov: expected a horizontal field of view of 10-120 degrees, got {self.fov}")
         if self.family == "apartment":
             self.apartment.validate()
+        sensor = self.sensor
+        if not 0.0 <= float(sensor.motion_blur) <= 1.0:
+            raise InputError(f"motion blur (--motion-blur): expected an exposure share of the pose "
+                             f"step in 0-1, got {sensor.motion_blur}")
+        if not 0.0 <= float(sensor.vignetting) < 1.0:
+            raise InputError(f"vignetting (--vignetting): expected a share of light lost at the "
+                             f"corners in [0, 1), got {sensor.vignetting}")
+        if not 0.0 <= float(sensor.saturation) <= 3.0:
+            raise InputError(f"saturation (--saturation): expected a gain in 0-3 (1: unchanged), got {sensor.saturation}")
+        if not 0.0 <= float(sensor.color_cast) <= 1.0:
+            raise InputError(f"colour cast (--color-cast): expected a strength in 0-1, got {sensor.color_cast}")
+        if not (int(sensor.jpeg_quality) == 0 or 1 <= int(sensor.jpeg_quality) <= 100):
+            raise InputError(f"jpeg quality (--jpeg-quality): expected 1-100 (0: off), got {sensor.jpeg_quality}")
 
 
 def scannet_intrinsics(height: int, width: int, fov: float | None = None) -> np.ndarray:
@@ -135,8 +156,9 @@ def generate(index: int, seed: int, config: SynthConfig | None = None, progress=
 
     config = config or SynthConfig()
     config.validate()
-    streams = np.random.SeedSequence([int(seed), int(index)]).spawn(6)
-    rng_layout, rng_path, rng_cloud, rng_color, rng_depth, rng_pose = (
+    # children 0-5 are those of earlier versions (spawn keys do not depend on the count)
+    streams = np.random.SeedSequence([int(seed), int(index)]).spawn(8)
+    rng_layout, rng_path, rng_cloud, rng_color, rng_depth, rng_pose, rng_detail, rng_cast = (
         np.random.default_rng(s) for s in streams)
     room_type = balanced_room_type(index) if config.layout.balance else None
     stride = int(config.frame_stride)
@@ -147,12 +169,18 @@ def generate(index: int, seed: int, config: SynthConfig | None = None, progress=
     else:
         layout = generate_layout(rng_layout, config.layout, room_type)
         true_all = handheld_trajectory(layout, num_poses, rng_path, config.trajectory)
+    if config.surface_detail:
+        add_surface_detail(layout, rng_detail)
     written_all = perturb_poses(true_all, rng_pose, config.sensor)
     frame_ids = list(range(0, num_poses, stride))
     true_poses, written = true_all[frame_ids], written_all[frame_ids]
     height, width = int(config.height), int(config.width)
     K = scannet_intrinsics(height, width, config.horizontal_fov())
-    exposure, balance = frame_gains(rng_color, len(frame_ids), config.sensor)
+    sensor = config.sensor
+    exposure, balance = frame_gains(rng_color, len(frame_ids), sensor)
+    if sensor.color_cast > 0:
+        balance = balance * color_cast(rng_cast, float(sensor.color_cast))[None]
+    falloff = vignette((height, width), float(sensor.vignetting))[..., None] if sensor.vignetting > 0 else None
     rgb = np.zeros((len(frame_ids), height, width, 3), np.uint8)
     depth = np.zeros((len(frame_ids), height, width), np.float32)
     semantic = np.zeros((len(frame_ids), height, width), np.int64)
@@ -163,8 +191,16 @@ def generate(index: int, seed: int, config: SynthConfig | None = None, progress=
             views = pool.map(lambda pose: render_view(layout, K, pose, height, width),
                              true_poses[start:start + chunk])
             for v, view in enumerate(views, start):
-                rgb[v] = sensor_color(view.radiance, float(exposure[v]), balance[v],
-                                      config.sensor.color_noise, rng_color)
+                radiance = view.radiance
+                if sensor.motion_blur > 0:
+                    radiance = motion_blur(radiance, view.depth, K, path_step(true_all, frame_ids[v]),
+                                           float(sensor.motion_blur))
+                if falloff is not None:
+                    radiance = radiance * falloff
+                rgb[v] = sensor_color(radiance, float(exposure[v]), balance[v], sensor.color_noise, rng_color,
+                                      float(sensor.saturation))
+                if sensor.jpeg_quality:
+                    rgb[v] = jpeg_round_trip(rgb[v], int(sensor.jpeg_quality))
                 depth[v] = sensor_depth(view.depth, view.incidence, rng_depth, config.sensor, fx=float(K[0, 0]))
                 semantic[v], instance[v] = view.semantic, view.instance
                 if progress is not None:
@@ -188,6 +224,15 @@ def generate(index: int, seed: int, config: SynthConfig | None = None, progress=
         scene_id=scene_name(index), classes=scannet20(), frame_ids=frame_ids,
     )
     return GeneratedScene(scene, layout, true_poses, raw)
+
+
+def path_step(poses: np.ndarray, index: int) -> np.ndarray:
+    """The camera's motion at path pose ``index`` [4,4]: the next pose in its frame (the last
+    pose repeats the step that led to it)."""
+    if poses.shape[0] < 2:
+        return np.eye(4)
+    i = min(int(index), poses.shape[0] - 2)
+    return np.linalg.inv(poses[i]) @ poses[i + 1]
 
 
 def generate_scene(index: int, seed: int, config: SynthConfig | None = None):

@@ -21,6 +21,7 @@ import numpy as np
 
 from odinseg.data.classes import SCANNET20
 from odinseg.data.synthetic.appearance import Material, slot_material
+from odinseg.data.synthetic.detail import IlluminationField, SurfaceDetail
 
 CLASS_ID: dict[str, int] = {name: label for label, name in SCANNET20.items()}
 ROOM_TYPES = ("bedroom", "living", "office", "kitchen", "bathroom", "conference")
@@ -61,6 +62,8 @@ class Primitive:
     # a wall inside the room box (apartment partitions, walls between rooms): rendered and
     # sampled like any object, not one of the room box's shell slabs
     interior: bool = False
+    # procedural layer over the material (SynthConfig.surface_detail; None: the material alone)
+    detail: SurfaceDetail | None = None
 
     def to_local(self, points: np.ndarray) -> np.ndarray:
         """World points [N,3] -> this primitive's frame (centre at the origin)."""
@@ -115,6 +118,8 @@ class Layout:
     # "type"}; doorways {"center": (x, y), "normal": axis 0/1, "width", "height", "rooms": (a, b)}
     rooms: list[dict] = field(default_factory=list)
     doorways: list[dict] = field(default_factory=list)
+    # smooth light variation over the room (SynthConfig.surface_detail; None: the point light alone)
+    illumination: IlluminationField | None = None
 
     @property
     def num_instances(self) -> int:

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from odinseg.data.synthetic.appearance import albedo, shade
+from odinseg.data.synthetic.detail import detail_albedo
 from odinseg.data.synthetic.layout import Layout
 
 _EPS = 1e-9
@@ -332,9 +333,14 @@ def _chunks(primitive: np.ndarray) -> list[tuple[int, np.ndarray]]:
 
 def _radiance(layout: Layout, p: int, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     prim = layout.primitives[p]
-    local = prim.to_local(points) + prim.texture_offset
-    return shade(albedo(prim.material, local), points, normals, layout.light, layout.ambient,
-                 prim.material.emission)
+    local = prim.to_local(points)
+    color = albedo(prim.material, local + prim.texture_offset)
+    if prim.detail is not None:
+        color = detail_albedo(prim.detail, color, local)
+    radiance = shade(color, points, normals, layout.light, layout.ambient, prim.material.emission)
+    if layout.illumination is not None:
+        radiance *= layout.illumination.factor(points)[:, None]
+    return radiance
 
 
 def surface_radiance(layout: Layout, points: np.ndarray, normals: np.ndarray,

@@ -10,8 +10,10 @@ benchmark's recorded scenes stay as they are) the shadow a structured-light proj
 camera casts behind every near edge, where a Kinect reads nothing, and (``registration_border``,
 off by default) the bands at the frame's edges that depth registered to the colour camera never
 covers. Colour: per-frame exposure and white balance drifting smoothly along
-the scan (auto-exposure), gamma 2.2, per-pixel noise. Poses: the written poses carry a small
-per-frame error and a drift that accumulates along the scan.
+the scan (auto-exposure), gamma 2.2, per-pixel noise; optionally (each off by default) motion
+blur along the camera's path during the exposure, vignetting, a saturation gain, a per-scene
+colour cast and a JPEG round trip. Poses: the written poses carry a small per-frame error and a
+drift that accumulates along the scan.
 """
 
 from __future__ import annotations
@@ -44,14 +46,26 @@ class SensorConfig:
     pose_noise_deg: float = 0.15
     pose_drift_m: float = 0.001
     pose_drift_deg: float = 0.05
+    # colour realism switches, all off by default (docs/synthetic.md, "Realism"):
+    # exposure time as a share of the time between consecutive poses of the path (motion blur)
+    motion_blur: float = 0.0
+    # share of the light lost at the image corners, falling off with the squared radius
+    vignetting: float = 0.0
+    # saturation gain of the camera's colour processing, in display space (1: off)
+    saturation: float = 1.0
+    # strength of a per-scene colour cast along the warm-cool axis (imperfect auto white balance)
+    color_cast: float = 0.0
+    # JPEG round trip of every colour frame at this quality (1-100; 0: off)
+    jpeg_quality: int = 0
 
     @classmethod
     def clean(cls) -> SensorConfig:
         """A perfect sensor: exact depth (still millimetre-quantised), colour and poses."""
         return cls(depth_noise=0.0, grazing_angle_deg=90.0, edge_dropout=0.0, dropout=0.0,
-                   depth_range=None, projector_baseline_m=0.0, registration_border=None, quantize_depth=True, color_noise=0.0, exposure_jitter=0.0,
-                   white_balance_jitter=0.0, pose_noise_m=0.0, pose_noise_deg=0.0,
-                   pose_drift_m=0.0, pose_drift_deg=0.0)
+                   depth_range=None, projector_baseline_m=0.0, registration_border=None, quantize_depth=True,
+                   color_noise=0.0, exposure_jitter=0.0, white_balance_jitter=0.0, pose_noise_m=0.0,
+                   pose_noise_deg=0.0, pose_drift_m=0.0, pose_drift_deg=0.0, motion_blur=0.0, vignetting=0.0,
+                   saturation=1.0, color_cast=0.0, jpeg_quality=0)
 
 
 def _ar1(rng: np.random.Generator, steps: int, dims: int, std: float, rho: float = 0.8) -> np.ndarray:
@@ -75,14 +89,87 @@ def frame_gains(rng: np.random.Generator, num_frames: int, config: SensorConfig
 
 
 def sensor_color(radiance: np.ndarray, exposure: float, balance: np.ndarray, noise: float,
-                 rng: np.random.Generator) -> np.ndarray:
-    """Linear radiance [H,W,3] -> uint8 [H,W,3] through exposure, white balance, gamma, noise
-    (float32 arithmetic: the result is 8-bit)."""
+                 rng: np.random.Generator, saturation: float = 1.0) -> np.ndarray:
+    """Linear radiance [H,W,3] -> uint8 [H,W,3] through exposure, white balance, gamma, the
+    saturation gain (chroma about the Rec. 601 luma, in display space), noise (float32
+    arithmetic: the result is 8-bit)."""
     gain = (np.float32(exposure) * balance.astype(np.float32))[None, None]
     value = tone_map(radiance.astype(np.float32) * gain) * np.float32(255.0)
+    if saturation != 1.0:
+        luma = value @ np.array([0.299, 0.587, 0.114], np.float32)
+        value = luma[..., None] + np.float32(saturation) * (value - luma[..., None])
     if noise > 0:
         value += np.float32(noise) * rng.standard_normal(value.shape, dtype=np.float32)
     return np.clip(np.rint(value), 0, 255).astype(np.uint8)
+
+
+def color_cast(rng: np.random.Generator, strength: float) -> np.ndarray:
+    """Per-scene white-balance gains [3]: log gains (a, t, -a) with a ~ strength * U(-0.5, 1)
+    along the warm-cool axis (indoor light is more often warm than cool) and a green-magenta
+    tint t ~ strength * U(-0.3, 0.3)."""
+    warm = strength * rng.uniform(-0.5, 1.0)
+    tint = strength * rng.uniform(-0.3, 0.3)
+    return np.exp(np.array([warm, tint, -warm]))
+
+
+def vignette(hw: tuple[int, int], strength: float) -> np.ndarray:
+    """Relative illumination [H,W]: 1 at the image centre, 1 - strength at the corners, falling
+    with the squared distance from the centre."""
+    h, w = hw
+    y, x = np.arange(h) - (h - 1) / 2, np.arange(w) - (w - 1) / 2
+    radius2 = (y[:, None] ** 2 + x[None, :] ** 2) / ((h - 1) ** 2 / 4 + (w - 1) ** 2 / 4)
+    return 1.0 - strength * radius2
+
+
+def motion_blur(radiance: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, step: np.ndarray,
+                exposure: float, max_taps: int = 32) -> np.ndarray:
+    """Radiance [H,W,3] integrated over the exposure while the camera moves.
+
+    depth: exact z-depth [H,W] (0 = no surface: treated as far, so only the rotation moves it);
+    intrinsics [3,3]; step [4,4]: the next pose in this camera's frame (inv(pose) @ next pose);
+    exposure: the share of that step the shutter is open, centred on the pose. Each pixel
+    averages the image at the positions its 3D point takes during the exposure (camera
+    interpolated along the step: rotation about its axis, translation linearly), one bilinear
+    tap per pixel of the longest path (first order: a neighbour's point is taken to move as this
+    pixel's does).
+    """
+    import cv2
+
+    h, w = depth.shape
+    v, u = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
+    z = np.where(depth > 0, depth, 1e4)
+    point = np.stack([(u - intrinsics[0, 2]) / intrinsics[0, 0] * z, (v - intrinsics[1, 2]) / intrinsics[1, 1] * z,
+                      z], axis=-1)
+    rotvec = cv2.Rodrigues(np.ascontiguousarray(step[:3, :3], dtype=np.float64))[0][:, 0]
+
+    def positions(fraction: float) -> tuple[np.ndarray, np.ndarray]:
+        rotation = _rotation(fraction * rotvec)
+        moved = (point - fraction * step[:3, 3]) @ rotation  # camera-at-fraction frame: R^T (X - t)
+        depth_f = np.maximum(moved[..., 2], 1e-6)
+        return (intrinsics[0, 0] * moved[..., 0] / depth_f + intrinsics[0, 2],
+                intrinsics[1, 1] * moved[..., 1] / depth_f + intrinsics[1, 2])
+
+    ends = [positions(sign * exposure / 2) for sign in (-1.0, 1.0)]
+    length = float(np.max(np.hypot(ends[1][0] - ends[0][0], ends[1][1] - ends[0][1])))
+    taps = int(np.clip(np.ceil(length) + 1, 2, max_taps))
+    source = radiance.astype(np.float32)
+    total = np.zeros_like(source)
+    for fraction in np.linspace(-exposure / 2, exposure / 2, taps):
+        map_x, map_y = positions(float(fraction))
+        total += cv2.remap(source, map_x.astype(np.float32), map_y.astype(np.float32), cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+    return total / np.float32(taps)
+
+
+def jpeg_round_trip(rgb: np.ndarray, quality: int) -> np.ndarray:
+    """uint8 [H,W,3] -> the same frame encoded as JPEG at ``quality`` (libjpeg through OpenCV,
+    4:2:0 chroma subsampling) and decoded."""
+    import cv2
+
+    ok, encoded = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("jpeg_round_trip: OpenCV could not encode the frame")
+    return np.ascontiguousarray(cv2.imdecode(encoded, cv2.IMREAD_COLOR)[..., ::-1])
 
 
 def quantize_mm(depth: np.ndarray) -> np.ndarray:
