@@ -82,8 +82,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="motion blur along the camera's path: the shutter is open for the share E of the "
                              "step between consecutive poses (0.02: about 13 ms at ScanNet's 1.5 exported frames "
                              "per second; default 0, off)")
-    parser.add_argument("--vignetting", type=float, default=0.0, metavar="V",
-                        help="lens vignetting: the share V of the light lost at the image corners (default 0, off)")
     parser.add_argument("--saturation", type=float, default=1.0, metavar="S",
                         help="saturation gain of the camera's colour processing (default 1, off)")
     parser.add_argument("--color-cast", type=float, default=0.0, metavar="C",
@@ -116,7 +114,6 @@ def config_from_args(args: argparse.Namespace):
     if getattr(args, "registration_border", False):
         sensor.registration_border = KINECT_REGISTRATION_BORDER
     sensor.motion_blur = float(getattr(args, "motion_blur", 0.0))
-    sensor.vignetting = float(getattr(args, "vignetting", 0.0))
     sensor.saturation = float(getattr(args, "saturation", 1.0))
     sensor.color_cast = float(getattr(args, "color_cast", 0.0))
     sensor.jpeg_quality = int(getattr(args, "jpeg_quality", 0))

@@ -36,7 +36,8 @@ class SurfaceDetail:
     each cell's brightness (1 +- variation); ``half`` [3]: the primitive's half extents;
     ``rects`` [K,4] (centre u, v, half u, v) and ``colors`` [K,3]: papers on the top face;
     ``shelf_z`` [S]: the tops of the boards books stand on (local z, ascending);
-    ``height``: skirting board height (m)."""
+    ``height``: skirting board height (m); ``offset`` [3]: added to the local point for tiles
+    (a checker material's texture offset, so that the grout runs along its cells)."""
 
     kind: str
     seed: int
@@ -50,6 +51,7 @@ class SurfaceDetail:
     colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     shelf_z: np.ndarray = field(default_factory=lambda: np.zeros(0))
     height: float = 0.08
+    offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 @dataclass
@@ -108,6 +110,7 @@ def detail_albedo(detail: SurfaceDetail, base: np.ndarray, local: np.ndarray) ->
     u, v = local[:, a], local[:, b]
     if detail.kind == "tiles":
         su, sv = detail.cell
+        u, v = u + detail.offset[a], v + detail.offset[b]
         tone = 1.0 + detail.variation * (2 * cell_random(detail.seed, np.floor(u / su), np.floor(v / sv)) - 1)
         grout = (_edge_distance(u, su) < detail.line / 2) | (_edge_distance(v, sv) < detail.line / 2)
         return np.where(grout[:, None], detail.line_color[None], np.clip(base * tone[:, None], 0, 1))
@@ -194,20 +197,25 @@ def add_surface_detail(layout, rng: np.random.Generator) -> None:
 def _choose_detail(layout, p: int, obj, prim, seed: int, rng: np.random.Generator) -> SurfaceDetail | None:
     label, half, pattern = obj.label, prim.half, prim.material.pattern
     if prim.kind != "box":
-        return SurfaceDetail("speckle", seed, cell=(0.02, 0.02), variation=0.12) if pattern == "noise" else None
+        if pattern != "noise":
+            return None
+        return SurfaceDetail("speckle", seed, cell=(0.02, 0.02), variation=float(rng.uniform(0.15, 0.3)))
     if label == "floor":
         if pattern == "wood" or (pattern == "plain" and rng.random() < 0.5):
             return SurfaceDetail("planks", seed, axes=(0, 1) if rng.random() < 0.5 else (1, 0),
                                  cell=(float(rng.uniform(0.09, 0.2)), float(rng.uniform(0.6, 1.5))),
                                  line=float(rng.uniform(0.003, 0.006)), line_color=0.3 * prim.material.color2,
-                                 variation=float(rng.uniform(0.08, 0.2)), half=half)
-        if pattern == "noise":
+                                 variation=float(rng.uniform(0.1, 0.25)), half=half)
+        if pattern in ("noise", "stripes"):  # carpets
             return SurfaceDetail("speckle", seed, cell=(float(rng.uniform(0.015, 0.03)),) * 2,
-                                 variation=float(rng.uniform(0.2, 0.35)), half=half)
-        side = float(rng.uniform(0.25, 0.6))
+                                 variation=float(rng.uniform(0.3, 0.5)), half=half)
+        # tiles; a checker floor is laid in tiles of its cells
+        checker = pattern == "checker"
+        side = prim.material.scale if checker else float(rng.uniform(0.25, 0.6))
         return SurfaceDetail("tiles", seed, cell=(side, side), line=float(rng.uniform(0.004, 0.01)),
                              line_color=_display(0.08, 0.1, float(rng.uniform(0.25, 0.8))),
-                             variation=float(rng.uniform(0.03, 0.1)), half=half)
+                             variation=float(rng.uniform(0.03, 0.1)), half=half,
+                             offset=prim.texture_offset if checker else np.zeros(3))
     if label == "wall":
         if prim.center[2] - half[2] > 1e-6:  # a lintel: not on the floor
             return None
@@ -226,15 +234,15 @@ def _choose_detail(layout, p: int, obj, prim, seed: int, rng: np.random.Generato
         return SurfaceDetail("books", seed, cell=(float(rng.uniform(0.02, 0.045)),) * 2, line=0.003,
                              shelf_z=np.asarray(tops, dtype=np.float64), half=half)
     if label in _TOPS and half[0] > 0.15 and half[1] > 0.15 and prim is _top_primitive(layout, obj):
-        count = int(rng.integers(1, 5))
-        size = rng.uniform([0.08, 0.1], [0.17, 0.16], size=(count, 2))
+        count = int(rng.integers(2, 9))
+        size = rng.uniform([0.04, 0.05], [0.15, 0.15], size=(count, 2))  # half sizes: notes to open books
         centre = rng.uniform(-1, 1, size=(count, 2)) * np.maximum(half[:2] - size, 0.0)
         white = rng.random(count) < 0.5
         colors = np.array([_display(0.12, 0.03, 0.95) if w else
                            _display(rng.uniform(), rng.uniform(0.3, 0.9), rng.uniform(0.2, 0.9)) for w in white])
         return SurfaceDetail("papers", seed, rects=np.concatenate([centre, size], axis=1), colors=colors, half=half)
     if pattern == "noise" and prim.material.amplitude >= 0.06:  # fabric
-        return SurfaceDetail("speckle", seed, cell=(0.02, 0.02), variation=float(rng.uniform(0.1, 0.2)), half=half)
+        return SurfaceDetail("speckle", seed, cell=(0.02, 0.02), variation=float(rng.uniform(0.15, 0.3)), half=half)
     return None
 
 

@@ -26,7 +26,6 @@ from odinseg.data.synthetic.sensor import (
     perturb_poses,
     sensor_color,
     sensor_depth,
-    vignette,
 )
 from odinseg.data.synthetic.trajectory import TrajectoryConfig, handheld_trajectory
 from odinseg.errors import InputError
@@ -98,9 +97,6 @@ class SynthConfig:
         if not 0.0 <= float(sensor.motion_blur) <= 1.0:
             raise InputError(f"motion blur (--motion-blur): expected an exposure share of the pose "
                              f"step in 0-1, got {sensor.motion_blur}")
-        if not 0.0 <= float(sensor.vignetting) < 1.0:
-            raise InputError(f"vignetting (--vignetting): expected a share of light lost at the "
-                             f"corners in [0, 1), got {sensor.vignetting}")
         if not 0.0 <= float(sensor.saturation) <= 3.0:
             raise InputError(f"saturation (--saturation): expected a gain in 0-3 (1: unchanged), got {sensor.saturation}")
         if not 0.0 <= float(sensor.color_cast) <= 1.0:
@@ -180,7 +176,6 @@ def generate(index: int, seed: int, config: SynthConfig | None = None, progress=
     exposure, balance = frame_gains(rng_color, len(frame_ids), sensor)
     if sensor.color_cast > 0:
         balance = balance * color_cast(rng_cast, float(sensor.color_cast))[None]
-    falloff = vignette((height, width), float(sensor.vignetting))[..., None] if sensor.vignetting > 0 else None
     rgb = np.zeros((len(frame_ids), height, width, 3), np.uint8)
     depth = np.zeros((len(frame_ids), height, width), np.float32)
     semantic = np.zeros((len(frame_ids), height, width), np.int64)
@@ -195,8 +190,6 @@ def generate(index: int, seed: int, config: SynthConfig | None = None, progress=
                 if sensor.motion_blur > 0:
                     radiance = motion_blur(radiance, view.depth, K, path_step(true_all, frame_ids[v]),
                                            float(sensor.motion_blur))
-                if falloff is not None:
-                    radiance = radiance * falloff
                 rgb[v] = sensor_color(radiance, float(exposure[v]), balance[v], sensor.color_noise, rng_color,
                                       float(sensor.saturation))
                 if sensor.jpeg_quality:

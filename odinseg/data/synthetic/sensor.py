@@ -11,7 +11,7 @@ camera casts behind every near edge, where a Kinect reads nothing, and (``regist
 off by default) the bands at the frame's edges that depth registered to the colour camera never
 covers. Colour: per-frame exposure and white balance drifting smoothly along
 the scan (auto-exposure), gamma 2.2, per-pixel noise; optionally (each off by default) motion
-blur along the camera's path during the exposure, vignetting, a saturation gain, a per-scene
+blur along the camera's path during the exposure, a saturation gain, a per-scene
 colour cast and a JPEG round trip. Poses: the written poses carry a small per-frame error and a
 drift that accumulates along the scan.
 """
@@ -49,8 +49,6 @@ class SensorConfig:
     # colour realism switches, all off by default (docs/synthetic.md, "Realism"):
     # exposure time as a share of the time between consecutive poses of the path (motion blur)
     motion_blur: float = 0.0
-    # share of the light lost at the image corners, falling off with the squared radius
-    vignetting: float = 0.0
     # saturation gain of the camera's colour processing, in display space (1: off)
     saturation: float = 1.0
     # strength of a per-scene colour cast along the warm-cool axis (imperfect auto white balance)
@@ -64,7 +62,7 @@ class SensorConfig:
         return cls(depth_noise=0.0, grazing_angle_deg=90.0, edge_dropout=0.0, dropout=0.0,
                    depth_range=None, projector_baseline_m=0.0, registration_border=None, quantize_depth=True,
                    color_noise=0.0, exposure_jitter=0.0, white_balance_jitter=0.0, pose_noise_m=0.0,
-                   pose_noise_deg=0.0, pose_drift_m=0.0, pose_drift_deg=0.0, motion_blur=0.0, vignetting=0.0,
+                   pose_noise_deg=0.0, pose_drift_m=0.0, pose_drift_deg=0.0, motion_blur=0.0,
                    saturation=1.0, color_cast=0.0, jpeg_quality=0)
 
 
@@ -110,15 +108,6 @@ def color_cast(rng: np.random.Generator, strength: float) -> np.ndarray:
     warm = strength * rng.uniform(-0.5, 1.0)
     tint = strength * rng.uniform(-0.3, 0.3)
     return np.exp(np.array([warm, tint, -warm]))
-
-
-def vignette(hw: tuple[int, int], strength: float) -> np.ndarray:
-    """Relative illumination [H,W]: 1 at the image centre, 1 - strength at the corners, falling
-    with the squared distance from the centre."""
-    h, w = hw
-    y, x = np.arange(h) - (h - 1) / 2, np.arange(w) - (w - 1) / 2
-    radius2 = (y[:, None] ** 2 + x[None, :] ** 2) / ((h - 1) ** 2 / 4 + (w - 1) ** 2 / 4)
-    return 1.0 - strength * radius2
 
 
 def motion_blur(radiance: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, step: np.ndarray,
