@@ -238,12 +238,14 @@ def test_books_stand_on_their_boards_and_papers_lie_on_the_top():
     from odinseg.data.synthetic.detail import SurfaceDetail, detail_albedo
 
     tops = np.array([-0.5, -0.1, 0.3])
-    books = SurfaceDetail("books", 11, cell=(0.03, 0.03), line=0.003, shelf_z=tops)
+    books = SurfaceDetail("books", 11, cell=(0.03, 0.03), line=0.003, shelf_z=tops, half=np.array([0.4, 0.005, 0.6]))
     x, z = np.meshgrid(np.linspace(-0.4, 0.4, 400), np.linspace(-0.7, 0.5, 600), indexing="ij")
-    local = np.column_stack([x.ravel(), np.zeros(x.size), z.ravel()])
+    local = np.column_stack([x.ravel(), np.full(x.size, 0.005), z.ravel()])  # the panel's front face
     base = np.full((local.shape[0], 3), 0.25)
     out = detail_albedo(books, base, local)
     changed = (out != base).any(axis=1)
+    back = local * np.array([1.0, -1.0, 1.0])  # the face against the wall shows the bare panel
+    assert np.array_equal(detail_albedo(books, base, back), base)
     # nothing below the lowest board or above the top one; books reach 55-95% of their bay
     assert not changed[(local[:, 2] < tops[0]) | (local[:, 2] >= tops[-1])].any()
     for low, high in zip(tops[:-1], tops[1:]):

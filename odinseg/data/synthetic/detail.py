@@ -145,10 +145,11 @@ def detail_albedo(detail: SurfaceDetail, base: np.ndarray, local: np.ndarray) ->
 
 
 def _books(detail: SurfaceDetail, base: np.ndarray, local: np.ndarray) -> np.ndarray:
-    """Book spines standing on each shelf board, seen on the shelf's back panel: one book per
-    ``cell[0]``-wide column of a bay, its colour, height (55-95% of the bay) and presence (80%)
-    hashed from (bay, column); gaps of ``line`` between spines."""
+    """Book spines standing on each shelf board, seen on the front (+y) face of the shelf's back
+    panel: one book per ``cell[0]``-wide column of a bay, its colour, height (55-95% of the bay)
+    and presence (80%) hashed from (bay, column); gaps of ``line`` between spines."""
     x, z = local[:, 0], local[:, 2]
+    front = local[:, 1] >= detail.half[1] - 1e-6
     tops = detail.shelf_z
     bay = np.searchsorted(tops, z, side="right") - 1
     usable = (bay >= 0) & (bay < tops.shape[0] - 1)
@@ -160,7 +161,7 @@ def _books(detail: SurfaceDetail, base: np.ndarray, local: np.ndarray) -> np.nda
     key = bay_c * 100003 + column
     height = (0.55 + 0.4 * cell_random(detail.seed, key)) * gap
     present = cell_random(detail.seed + 1, key) < 0.8
-    spine = usable & present & (z - floor_z < height) & (_edge_distance(x, width) >= detail.line / 2)
+    spine = front & usable & present & (z - floor_z < height) & (_edge_distance(x, width) >= detail.line / 2)
     hue = cell_random(detail.seed + 2, key)
     sat = 0.25 + 0.6 * cell_random(detail.seed + 3, key)
     val = 0.15 + 0.75 * cell_random(detail.seed + 4, key)
