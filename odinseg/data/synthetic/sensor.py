@@ -94,7 +94,8 @@ def sensor_color(radiance: np.ndarray, exposure: float, balance: np.ndarray, noi
     gain = (np.float32(exposure) * balance.astype(np.float32))[None, None]
     value = tone_map(radiance.astype(np.float32) * gain) * np.float32(255.0)
     if saturation != 1.0:
-        luma = value @ np.array([0.299, 0.587, 0.114], np.float32)
+        # elementwise rather than a BLAS product, whose rounding may depend on threading
+        luma = value[..., 0] * np.float32(0.299) + value[..., 1] * np.float32(0.587) + value[..., 2] * np.float32(0.114)
         value = luma[..., None] + np.float32(saturation) * (value - luma[..., None])
     if noise > 0:
         value += np.float32(noise) * rng.standard_normal(value.shape, dtype=np.float32)
