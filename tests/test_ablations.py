@@ -171,7 +171,7 @@ def test_bad_input_is_one_line_and_nothing_runs(tmp_path, capsys):
 
 
 def _args(out: Path, steps: int, *extra: str, extra_set: tuple[str, ...] = ()) -> list[str]:
-    return ["--out", str(out), "--variants", "full", "--views", "1", "2", "--steps", str(steps),
+    return ["--out", str(out), "--variants", "full", "--claim-seeds", "0", "--views", "1", "2", "--steps", str(steps),
             "--pretrain-2d-steps", "2",
             "--json", str(out / "ablations.json"), *TINY, *extra, "--set", *TINY_SET, *extra_set]
 

@@ -188,6 +188,43 @@ def test_datasets_and_collate(tmp_path):
     assert all(t.masks.shape[1:] == (32, 32) for t in batch_2d.targets)
 
 
+def test_3d_samples_draw_again_when_a_window_has_no_depth(tmp_path):
+    """Frames without any depth (a close sweep under the sensor's range): a window of only such
+    frames is drawn again from the same stream; a window with depth is the sample it was; a
+    scene with no depth at all is a one-line error naming it."""
+    from PIL import Image
+
+    from odinseg.errors import InputError
+
+    root = write_dataset(tmp_path / "data", num_train=2, num_val=0, hw=(24, 32), num_views=8)
+    folders = list_scenes(root, "train")
+    blind = {0, 1, 2}  # frames of scene 0 whose depth reads 0 everywhere
+    for frame in blind:
+        path = folders[0] / "depth" / f"{frame}.png"
+        Image.fromarray(np.zeros(np.asarray(Image.open(path)).shape, np.uint16)).save(path)
+    config = DataConfig(root=str(root), num_frames=2, max_stride=1)
+    augment = AugmentConfig(crop_size=32)
+    dataset = SceneDataset(folders, scannet20(), config, augment)
+    redrawn = 0
+    for seed in range(40):
+        key = SampleKey(index=0, seed=seed, num_views=1)
+        sample = dataset[key]
+        assert bool((sample.scene.depth > 0).any()), seed
+        rng = np.random.default_rng(seed)
+        first = drop_cameras(sample_frame_indices(8, 2, 1, rng), 1, rng)
+        if set(first.tolist()) <= blind:
+            redrawn += 1
+            assert sample.scene.frame_ids != [int(i) for i in first]
+        else:
+            assert sample.scene.frame_ids == [int(i) for i in first], seed
+    assert redrawn >= 5  # the test can tell: many first windows saw nothing
+    for frame in range(8):
+        path = folders[1] / "depth" / f"{frame}.png"
+        Image.fromarray(np.zeros(np.asarray(Image.open(path)).shape, np.uint16)).save(path)
+    with pytest.raises(InputError, match=r"floor01: no valid depth in 8 sampled frame windows"):
+        dataset[SampleKey(index=1, seed=0, num_views=0)]
+
+
 def test_samples_read_only_their_frames_and_equal_whole_scene_samples(tmp_path, monkeypatch):
     # reference: the whole scene read, then the sample's views selected (what the loader did before)
     from odinseg.data import scannet

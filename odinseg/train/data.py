@@ -297,6 +297,9 @@ class _ScenesDataset:
         return dataclasses.replace(scene, scene_id=scene_name(folder), **points)
 
 
+DEPTH_WINDOW_TRIES = 8  # frame windows a 3D sample draws before a scene without depth is an error
+
+
 class SceneDataset(_ScenesDataset):
     """3D training samples; indexed by :class:`SampleKey` (see the module docstring)."""
 
@@ -307,9 +310,18 @@ class SceneDataset(_ScenesDataset):
             raise InputError(f"scene {self.folders[key.index]}: 3D training needs the mesh "
                              "(<scene>_vh_clean_2.ply with segments and aggregation)")
         num_views = len(self.frame_ids(key.index))
-        indices = sample_frame_indices(num_views, self.config.num_frames, self.config.max_stride, rng)
-        indices = drop_cameras(indices, key.num_views, rng)
-        scene = augment_scene(self.read(key.index, indices, points), self.augment, rng)
+        # a window can see nothing (close sweeps of the apartment family: every frame nearer
+        # than the sensor's range, or a crop of its holes): draw again from the same stream, so
+        # a sample whose first window has depth is what it was before
+        for _ in range(DEPTH_WINDOW_TRIES):
+            indices = sample_frame_indices(num_views, self.config.num_frames, self.config.max_stride, rng)
+            indices = drop_cameras(indices, key.num_views, rng)
+            scene = augment_scene(self.read(key.index, indices, points), self.augment, rng)
+            if bool((torch.isfinite(scene.depth) & (scene.depth > 0)).any()):
+                break
+        else:
+            raise InputError(f"scene {self.folders[key.index]}: no valid depth in {DEPTH_WINDOW_TRIES} "
+                             "sampled frame windows (expected depth > 0 in some view of a 3D sample)")
         targets = instance_targets_3d(scene, self.classes)
         if not self.config.use_segments:
             scene = dataclasses.replace(scene, segments=None)
