@@ -211,17 +211,33 @@ def _synth_config(height: int, width: int, frames: int, synth_overrides: list[st
     return config
 
 
+_LATER_SYNTH_DEFAULTS = {"surface_detail": False}  # SynthConfig fields added after markers were written
+_LATER_SENSOR_DEFAULTS = {"motion_blur": 0.0, "saturation": 1.0, "color_cast": 0.0, "jpeg_quality": 0}
+
+
+def dataset_settings(scenes: int, seed: int, config) -> dict:
+    """What ``ablation_data.json`` records of a generated dataset: settings at their defaults
+    that were added after markers were first written are left out, so older datasets stay valid."""
+    settings = {"scenes": scenes, "seed": seed, "config": dataclasses.asdict(config)}
+    settings = json.loads(json.dumps(settings))  # tuples as lists, as they read back
+    if config.family == "room" and config.fov is None:  # as markers written before the families
+        for key in ("family", "fov", "apartment"):
+            settings["config"].pop(key, None)
+    # as markers written before the realism switches, while they are off
+    settings["config"] = {k: v for k, v in settings["config"].items()
+                          if not (k in _LATER_SYNTH_DEFAULTS and v == _LATER_SYNTH_DEFAULTS[k])}
+    settings["config"]["sensor"] = {k: v for k, v in settings["config"]["sensor"].items()
+                                    if not (k in _LATER_SENSOR_DEFAULTS and v == _LATER_SENSOR_DEFAULTS[k])}
+    return settings
+
+
 def ensure_dataset(folder: Path, scenes: int, seed: int, config, workers: int) -> Path:
     """``folder`` holding ``scenes`` synthetic scenes of ``seed`` (generated unless a complete
     copy with the same settings is there; ``ablation_data.json`` marks it complete)."""
     from odinseg.data.synthetic.dataset import write_dataset
 
     marker = folder / "ablation_data.json"
-    settings = {"scenes": scenes, "seed": seed, "config": dataclasses.asdict(config)}
-    settings = json.loads(json.dumps(settings))  # tuples as lists, as they read back
-    if config.family == "room" and config.fov is None:  # as markers written before the families
-        for key in ("family", "fov", "apartment"):
-            settings["config"].pop(key, None)
+    settings = dataset_settings(scenes, seed, config)
     if marker.is_file():
         if json.loads(marker.read_text()) == settings:
             return folder

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import dataclasses
 import json
 import logging
 import math
@@ -246,3 +247,22 @@ def test_rows_skip_and_resume(tmp_path, monkeypatch, caplog):
     assert [{k: v for k, v in r.items() if k != "wall_s"} for r in resumed] == strip
     weights = "model.safetensors"
     assert (_checkpoint(second, steps) / weights).read_bytes() == (_checkpoint(first, steps) / weights).read_bytes()
+
+
+def test_dataset_markers_written_before_later_settings_stay_valid():
+    """A dataset generated before a SynthConfig field existed keeps matching its marker while
+    the new field is at its default; switched on, the field is recorded."""
+    from odinseg.data.synthetic.generator import SynthConfig
+    from odinseg.data.synthetic.sensor import SensorConfig
+
+    config = SynthConfig()
+    assert all(getattr(config, k) == v for k, v in ab._LATER_SYNTH_DEFAULTS.items())
+    assert all(getattr(SensorConfig(), k) == v for k, v in ab._LATER_SENSOR_DEFAULTS.items())
+    settings = ab.dataset_settings(4, 1000, config)["config"]
+    everything = json.loads(json.dumps(dataclasses.asdict(config)))
+    assert set(everything) - set(settings) == {"family", "fov", "apartment", "surface_detail"}
+    assert set(everything["sensor"]) - set(settings["sensor"]) == set(ab._LATER_SENSOR_DEFAULTS)
+    switched = dataclasses.replace(config, surface_detail=True,
+                                   sensor=dataclasses.replace(config.sensor, jpeg_quality=90))
+    on = ab.dataset_settings(4, 1000, switched)["config"]
+    assert on["surface_detail"] is True and on["sensor"]["jpeg_quality"] == 90
