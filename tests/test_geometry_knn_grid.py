@@ -183,18 +183,19 @@ def test_grid_other_paths(monkeypatch):
 
 
 @pytest.mark.slow
-def test_grid_user_size_matches_exact_backends():
+@pytest.mark.parametrize("backend", CELL_BACKENDS)
+def test_cell_backend_user_size_matches_exact_backends(backend):
     # about 200k voxel centres of a room's surfaces, 2 cm: exact centres (ties everywhere)
-    # and jittered means; grid against the kdtree path on all rows and the chunked path on
-    # a sample (both exact, tested against brute force above)
+    # and jittered means; against the kdtree path on all rows, the chunked path on a sample
+    # and the brute force on a sparser one
     for jitter in (0.0, 0.45):
         points = room_surface(0.02, size=(4.6, 4.0, 2.8), jitter=jitter, seed=4)
         assert points.shape[0] >= 200_000
-        got = knn(points, points, 8, backend="grid")
+        got = knn(points, points, 8, backend=backend)
         assert_same(got, knn(points, points, 8, backend="kdtree"))
-        sample = torch.arange(0, points.shape[0], 97)
-        assert_same((got[0][sample], got[1][sample]),
-                    knn(points[sample], points, 8, backend="chunked"))
+        for step, reference in ((97, "chunked"), (1999, "brute")):
+            sample = torch.arange(0, points.shape[0], step)
+            assert_same((got[0][sample], got[1][sample]), knn(points[sample], points, 8, backend=reference))
 
 
 def test_grid_bad_input_messages():

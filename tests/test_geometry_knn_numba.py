@@ -96,18 +96,3 @@ def test_numba_compiles_without_a_writable_cache(monkeypatch):
 
     compiled = numba_module._compile(add)
     assert compiled(2, 3) == 5 and not compiled._cache_hits and hasattr(compiled, "py_func")
-
-
-@pytest.mark.slow
-def test_numba_user_size_matches_the_grid_backend():
-    # about 200k voxel centres of a room's surfaces, 2 cm: exact centres (ties everywhere)
-    # and jittered means; numba against the grid backend on all rows (both exact, tested
-    # against brute force above) and the brute force on a sample
-    for jitter in (0.0, 0.45):
-        points = room_surface(0.02, size=(4.6, 4.0, 2.8), jitter=jitter, seed=4)
-        assert points.shape[0] >= 200_000
-        got = knn(points, points, 8, backend="numba")
-        assert_same(got, knn(points, points, 8, backend="grid"))
-        sample = torch.arange(0, points.shape[0], 1999)
-        assert_same((got[0][sample], got[1][sample]),
-                    knn(points[sample], points, 8, backend="brute"))
