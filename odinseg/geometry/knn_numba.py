@@ -48,6 +48,8 @@ SIDE_FACTOR = 2.0
 TABLE_CELLS_PER_POINT = 8
 TABLE_CELLS = 1 << 21
 _NONE = np.iinfo(np.int64).max  # row of an empty k-best slot (after every real row)
+# A query's first threshold: this multiple of the previous query's k-th key.
+GUESS_FACTOR = 1.25
 
 
 def _compile(function=None, **options):
@@ -160,6 +162,52 @@ def _scan(first, last, xs, ys, zs, rows, qx, qy, qz, best_key, best_row, filled,
 
 
 @_compile(inline="always")
+def _collect(first, last, xs, ys, zs, rows, qx, qy, qz, threshold, cand_key, cand_row,
+             collected):
+    """Append the references first..last-1 whose key is <= threshold to cand_key / cand_row
+    (written unconditionally, kept by advancing the count: no branch per reference);
+    returns the new count."""
+    for j in range(first, last):
+        dx = xs[j] - qx
+        dy = ys[j] - qy
+        dz = zs[j] - qz
+        key = dx * dx + dy * dy + dz * dz  # the module's key, in its order
+        cand_key[collected] = key
+        cand_row[collected] = rows[j]
+        collected += key <= threshold
+    return collected
+
+
+@_compile(inline="always")
+def _select(cand_key, cand_row, count, best_key, best_row):
+    """The (key, row) k-best lists [k] (sorted; inf / _NONE where fewer) of the ``count``
+    collected candidates; returns how many slots are taken."""
+    k = best_key.shape[0]
+    best_key[:] = np.inf
+    best_row[:] = _NONE
+    filled = 0
+    for j in range(count):
+        key = cand_key[j]
+        row = cand_row[j]
+        if filled < k:
+            slot = filled
+            filled += 1
+        else:
+            worst = best_key[k - 1]
+            if key > worst or (key == worst and row > best_row[k - 1]):
+                continue
+            slot = k - 1
+        while slot > 0 and (best_key[slot - 1] > key
+                            or (best_key[slot - 1] == key and best_row[slot - 1] > row)):
+            best_key[slot] = best_key[slot - 1]
+            best_row[slot] = best_row[slot - 1]
+            slot -= 1
+        best_key[slot] = key
+        best_row[slot] = row
+    return filled
+
+
+@_compile(inline="always")
 def _gap(offset, below, above):
     """Distance in cells along one axis from a query to the cell ``offset`` cells from its
     own; below / above: its distances to its own cell's lower / upper face."""
@@ -205,19 +253,6 @@ def _counting_sort(keys, size):
         table[keys[i]] -= 1
         order[table[keys[i]]] = i
     return order, table
-
-
-def _near_first_offsets() -> np.ndarray:
-    """The 27 cell offsets of a 3x3x3 block [27,3] in near-side coordinates (per axis +1:
-    towards the face of its own cell nearest to the query, -1: away from it), by expected
-    squared gap (1/12 of a cell side squared a near step, 7/12 a far step, for a query
-    uniform in its half of the cell): near cells first shrink the k-th key early."""
-    grid = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    expected = 7 * (grid == -1).sum(1) + (grid == 1).sum(1)
-    return grid[np.argsort(expected, kind="stable")]
-
-
-_NEAR_FIRST = _near_first_offsets()
 
 
 @_compile(inline="always")
@@ -313,27 +348,40 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
     for i in range(max(inside_count, 1), m + 1):
         num_groups += 1
         groups[num_groups] = i
-    near_first = _NEAR_FIRST
-    block_first = np.empty(27, np.int64)
+    block_first = np.empty(27, np.int64)  # the occupied cells of a group's 3x3x3 block
     block_last = np.empty(27, np.int64)
+    block_offset = np.empty((27, 3), np.int64)  # per axis 0 / 1 / 2: below / own / above
     best_key = np.empty(k)
     best_row = np.empty(k, np.int64)
     below = np.empty(3)
     above = np.empty(3)
-    side = np.empty(3, np.int64)  # per axis the neighbour cell nearest to the query: -1 / +1
-    lower = np.zeros((3, 3))  # per axis the squared gaps to its far, own and near neighbour
+    gap = np.zeros((3, 3))  # per axis the squared gaps to the cell below, its own, above
     keep = 1.0 - _SLACK  # keys are within a few ulps of the exact squared distances
+    cand_key = np.empty(1)
+    cand_row = np.empty(1, np.int64)
+    guess = np.inf  # the k-th key of the previous query
     for group in range(num_groups):
         gx, gy, gz = q_cell[groups[group], 0], q_cell[groups[group], 1], q_cell[groups[group], 2]
-        block_first[:] = 0
-        block_last[:] = 0
-        for column in range(9):  # block index o = column * 3 + dz + 1
+        occupied = 0
+        block_count = 0  # references in the block
+        for column in range(9):
             x, y = gx + column // 3 - 1, gy + column % 3 - 1
             if x < 0 or x > top[0] or y < 0 or y > top[1]:
                 continue
             for dz in range(max(-gz, -1), min(top[2] - gz, 1) + 1):
-                block_first[column * 3 + dz + 1], block_last[column * 3 + dz + 1] = _run(
-                    (x * dims_y + y) * dims_z + gz + dz, dense, table, hash_keys, hash_cells)
+                first, last = _run((x * dims_y + y) * dims_z + gz + dz, dense, table,
+                                   hash_keys, hash_cells)
+                if first == last:
+                    continue
+                block_first[occupied], block_last[occupied] = first, last
+                block_offset[occupied, 0] = column // 3
+                block_offset[occupied, 1] = column % 3
+                block_offset[occupied, 2] = dz + 1
+                occupied += 1
+                block_count += last - first
+        if block_count + 1 > cand_key.shape[0]:
+            cand_key = np.empty(2 * block_count + 1)
+            cand_row = np.empty(2 * block_count + 1, np.int64)
         for p in range(groups[group], groups[group + 1]):
             qx, qy, qz = qxs[p], qys[p], qzs[p]
             near = 1.0  # cells to the nearest face of its own cell
@@ -341,26 +389,27 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
                 u, c = _cell_of(coordinate, low[a], h)
                 below[a] = u - c
                 above[a] = 1.0 - below[a]
-                side[a] = 1 if above[a] < below[a] else -1
                 near = min(near, below[a], above[a])
-                lower[a, 0] = _lower_sq(max(below[a], above[a]), h, margin)
-                lower[a, 2] = _lower_sq(min(below[a], above[a]), h, margin)
-            best_key[:] = np.inf
-            best_row[:] = _NONE
-            filled = 0
-            accounted = 0  # references scanned or proven farther than the k-th key
-            for i in range(27):
-                tx, ty, tz = near_first[i, 0], near_first[i, 1], near_first[i, 2]
-                o = (tx * side[0] + 1) * 9 + (ty * side[1] + 1) * 3 + tz * side[2] + 1
-                count = block_last[o] - block_first[o]
-                if count == 0:
-                    continue
-                accounted += count
-                if (lower[0, tx + 1] + lower[1, ty + 1] + lower[2, tz + 1]) * keep \
-                        > best_key[k - 1]:
-                    continue
-                filled = _scan(block_first[o], block_last[o], xs, ys, zs, rows, qx, qy, qz,
-                               best_key, best_row, filled, buffer)
+                gap[a, 0] = _lower_sq(below[a], h, margin)
+                gap[a, 2] = _lower_sq(above[a], h, margin)
+            # The keys within a threshold, collected without a branch per reference, then
+            # ordered; the threshold starts from the previous query's k-th key and grows
+            # until k references are within it (or the block is read whole).
+            threshold = guess * GUESS_FACTOR
+            while True:
+                collected = 0
+                for c in range(occupied):
+                    if (gap[0, block_offset[c, 0]] + gap[1, block_offset[c, 1]]
+                            + gap[2, block_offset[c, 2]]) * keep > threshold:
+                        continue
+                    collected = _collect(block_first[c], block_last[c], xs, ys, zs, rows,
+                                         qx, qy, qz, threshold, cand_key, cand_row, collected)
+                if collected >= k or threshold == np.inf:
+                    break
+                threshold = np.inf if threshold >= h * h else max(4.0 * threshold, h * h / 16)
+            filled = _select(cand_key, cand_row, collected, best_key, best_row)
+            guess = best_key[k - 1]
+            accounted = block_count  # references scanned or proven farther than the k-th key
             radius = 1
             done = False
             while True:
