@@ -49,7 +49,7 @@ TABLE_CELLS_PER_POINT = 8
 TABLE_CELLS = 1 << 21
 _NONE = np.iinfo(np.int64).max  # row of an empty k-best slot (after every real row)
 # A query's first threshold: this multiple of the previous query's k-th key.
-GUESS_FACTOR = 1.25
+GUESS_FACTOR = 1.4
 
 
 def _compile(function=None, **options):
@@ -406,7 +406,7 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
                                          qx, qy, qz, threshold, cand_key, cand_row, collected)
                 if collected >= k or threshold == np.inf:
                     break
-                threshold = np.inf if threshold >= h * h else max(4.0 * threshold, h * h / 16)
+                threshold = np.inf if threshold >= h * h else max(2.0 * threshold, h * h / 16)
             filled = _select(cand_key, cand_row, collected, best_key, best_row)
             guess = best_key[k - 1]
             accounted = block_count  # references scanned or proven farther than the k-th key
