@@ -292,7 +292,9 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
     dims_y, dims_z = top[1] + 1, top[2] + 1
     cells = (top[0] + 1) * dims_y * dims_z
     dense = cells <= max_table
-    ref_key = (ref_cell[:, 0] * dims_y + ref_cell[:, 1]) * dims_z + ref_cell[:, 2]
+    ref_key = np.empty(n, np.int64)
+    for i in range(n):
+        ref_key[i] = (ref_cell[i, 0] * dims_y + ref_cell[i, 1]) * dims_z + ref_cell[i, 2]
     hash_keys = np.empty(0, np.int64)
     hash_cells = np.empty(0, np.int64)
     if dense:
@@ -300,7 +302,9 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
     else:
         hash_keys, hash_cells, table, rows = _bucket(ref_cell[:, 0], ref_cell[:, 1],
                                                         ref_cell[:, 2], dims_y, dims_z)
-    xs, ys, zs = reference[rows, 0], reference[rows, 1], reference[rows, 2]
+    xs, ys, zs = np.empty(n), np.empty(n), np.empty(n)
+    for i in range(n):  # one pass of scattered reads
+        xs[i], ys[i], zs[i] = reference[rows[i], 0], reference[rows[i], 1], reference[rows[i], 2]
     largest_cell = 0
     for c in range(table.shape[0] - 1):
         largest_cell = max(largest_cell, table[c + 1] - table[c])
@@ -350,12 +354,12 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
         groups[num_groups] = i
     block_first = np.empty(27, np.int64)  # the occupied cells of a group's 3x3x3 block
     block_last = np.empty(27, np.int64)
-    block_offset = np.empty((27, 3), np.int64)  # per axis 0 / 1 / 2: below / own / above
+    block_gaps = np.empty((27, 3), np.int64)  # the cell's entries of ``gap`` per axis
     best_key = np.empty(k)
     best_row = np.empty(k, np.int64)
     below = np.empty(3)
     above = np.empty(3)
-    gap = np.zeros((3, 3))  # per axis the squared gaps to the cell below, its own, above
+    gap = np.zeros(9)  # 3 * axis + 0 / 1 / 2: the squared gap to the cell below / own / above
     keep = 1.0 - _SLACK  # keys are within a few ulps of the exact squared distances
     cand_key = np.empty(1)
     cand_row = np.empty(1, np.int64)
@@ -374,9 +378,9 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
                 if first == last:
                     continue
                 block_first[occupied], block_last[occupied] = first, last
-                block_offset[occupied, 0] = column // 3
-                block_offset[occupied, 1] = column % 3
-                block_offset[occupied, 2] = dz + 1
+                block_gaps[occupied, 0] = column // 3
+                block_gaps[occupied, 1] = 3 + column % 3
+                block_gaps[occupied, 2] = 7 + dz
                 occupied += 1
                 block_count += last - first
         if block_count + 1 > cand_key.shape[0]:
@@ -390,8 +394,8 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
                 below[a] = u - c
                 above[a] = 1.0 - below[a]
                 near = min(near, below[a], above[a])
-                gap[a, 0] = _lower_sq(below[a], h, margin)
-                gap[a, 2] = _lower_sq(above[a], h, margin)
+                gap[3 * a] = _lower_sq(below[a], h, margin)
+                gap[3 * a + 2] = _lower_sq(above[a], h, margin)
             # The keys within a threshold, collected without a branch per reference, then
             # ordered; the threshold starts from the previous query's k-th key and grows
             # until k references are within it (or the block is read whole).
@@ -399,8 +403,8 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
             while True:
                 collected = 0
                 for c in range(occupied):
-                    if (gap[0, block_offset[c, 0]] + gap[1, block_offset[c, 1]]
-                            + gap[2, block_offset[c, 2]]) * keep > threshold:
+                    if (gap[block_gaps[c, 0]] + gap[block_gaps[c, 1]]
+                            + gap[block_gaps[c, 2]]) * keep > threshold:
                         continue
                     collected = _collect(block_first[c], block_last[c], xs, ys, zs, rows,
                                          qx, qy, qz, threshold, cand_key, cand_row, collected)
