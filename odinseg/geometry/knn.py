@@ -14,10 +14,10 @@ ulp may share a returned distance while keeping their key order.
 
 Backends (chosen in ``choose_backend``, the one place that decides):
 - ``"numba"``: the default on CPU when numba is installed (``odinseg[fast]``). The same
-  kind of cell search as ``"grid"`` in compiled loops (``knn_numba``): per query a (key,
-  row) k-best list over the 3x3x3 cells around it, read near side first, cells beyond the
-  k-th key skipped, further rings until the rounding-safe bound proves the list; the rest go
-  to the ``"kdtree"`` path. Bit-identical to ``"grid"`` (the same float64 keys in the same
+  kind of cell search as ``"grid"`` in compiled loops (``knn_numba``): per query the keys
+  of the 3x3x3 cells around it within a threshold (from the previous query's k-th key) kept
+  without a branch per reference, then ordered by (key, row); further rings until the
+  rounding-safe bound proves the list; the rest go to the ``"kdtree"`` path. Bit-identical to ``"grid"`` (the same float64 keys in the same
   operation order).
 - ``"grid"``: the default on CPU without numba. A hashed block search (``_GridSearch``): the reference
   points are sorted into cubic cells (a side picked from the cloud's density, one origin per

@@ -13,15 +13,20 @@ contiguous run), or, when the grid has more than TABLE_CELLS_PER_POINT cells a p
 TABLE_CELLS), bucketed by an open-addressing hash table of the occupied cells (O(N) memory
 for any extent, slower lookups). Within a cell, rows ascend.
 
-Search. Queries are grouped by cell; each group reads the 3x3x3 cells around its cell once
-(three consecutive runs per z column), and each of its queries keeps an ordered (key, row)
-k-best list while it scans them in near-side-first order (its own cell, then the faces,
-edges and corner on the side of the faces nearest to it, then the far side), skipping a
-cell whose squared distance from the query is beyond the current k-th key (all bounds in
-squared metres: no square root per cell). A query is proven when its k-th key is below the
-squared distance from the query to the outside of the cells read so far (a rounding margin
-and a 1e-12 relative slack included, as in ``knn_grid``), or when they hold its whole scene;
-otherwise it reads the next ring of cells (5^3, 7^3, 9^3 blocks). Queries still unproven
+Search. Queries are grouped by cell; each group lists the occupied cells of the 3x3x3 block
+around its cell once (three consecutive runs per z column). Each query takes a threshold
+(GUESS_FACTOR x the previous query's k-th key: neighbouring queries have similar ones) and
+computes the keys of the block's cells whose squared distance from it is within the
+threshold, keeping those <= threshold in a candidate buffer without a branch per reference
+(each key is written, the count advances by the comparison); with fewer than k kept, the
+threshold doubles and the block is read again (at most until it is read whole). The kept
+candidates (about 10 a query on voxel centres) are then ordered into a (key, row) k-best
+list. Every reference not kept has a key above the threshold, hence above the k-th key:
+ties at the k-th key are always kept, so the lowest-row rule holds. A query is proven when
+its k-th key is below the squared distance from the query to the outside of the block (a
+rounding margin and a 1e-12 relative slack included, as in ``knn_grid``; all bounds in
+squared metres), or when the block holds its whole scene; otherwise it reads the next ring
+of cells (5^3, 7^3, 9^3 blocks) into its list by sorted insertion. Queries still unproven
 after ``MAX_RING`` (isolated points, very uneven density) are returned as ``left`` for the
 caller's kdtree path, so the result is exact for every input. One thread.
 """
@@ -48,7 +53,8 @@ SIDE_FACTOR = 2.0
 TABLE_CELLS_PER_POINT = 8
 TABLE_CELLS = 1 << 21
 _NONE = np.iinfo(np.int64).max  # row of an empty k-best slot (after every real row)
-# A query's first threshold: this multiple of the previous query's k-th key.
+# A query's first threshold: this multiple of the previous query's k-th key (on voxel centres
+# about 10 references a query within it, and a few % of the queries reading their block twice).
 GUESS_FACTOR = 1.4
 
 
