@@ -31,7 +31,7 @@ pixel_std: [58.395, 57.12, 57.375]
 class_head:
   kind: linear
   temperature: 0.07
-  text_encoder: {path: '', max_tokens: 256}
+  text_encoder: {path: '', max_tokens: 256, prompt_mode: ours}
   class_names: []
 token_mode: valid
 only_2d: false
