@@ -133,32 +133,10 @@ def _find(table_keys, table_cells, key):
 
 
 @_compile(inline="always")
-def _insert(key, row, best_key, best_row, filled):
-    """Insert (key, row) into the (key, row) k-best lists [k], sorted by key then row, of
-    which ``filled`` slots are taken; returns the new count."""
-    k = best_key.shape[0]
-    if filled < k:
-        slot = filled
-        filled += 1
-    else:
-        worst = best_key[k - 1]
-        if key > worst or (key == worst and row > best_row[k - 1]):
-            return filled
-        slot = k - 1
-    while slot > 0 and (best_key[slot - 1] > key
-                        or (best_key[slot - 1] == key and best_row[slot - 1] > row)):
-        best_key[slot] = best_key[slot - 1]
-        best_row[slot] = best_row[slot - 1]
-        slot -= 1
-    best_key[slot] = key
-    best_row[slot] = row
-    return filled
-
-
-@_compile(inline="always")
 def _scan(first, last, xs, ys, zs, rows, qx, qy, qz, best_key, best_row, filled, buffer):
     """Insert the sorted references first..last-1 into the (key, row) k-best lists, of
     which ``filled`` slots are taken; returns the new count."""
+    k = best_key.shape[0]
     count = last - first
     for j in range(count):  # keys first (a loop without branches: vectorised)
         dx = xs[first + j] - qx
@@ -166,7 +144,26 @@ def _scan(first, last, xs, ys, zs, rows, qx, qy, qz, best_key, best_row, filled,
         dz = zs[first + j] - qz
         buffer[j] = dx * dx + dy * dy + dz * dz  # the module's key, in its order
     for j in range(count):
-        filled = _insert(buffer[j], rows[first + j], best_key, best_row, filled)
+        key = buffer[j]
+        row = rows[first + j]
+        if filled < k:
+            slot = filled
+            filled += 1
+        else:
+            worst = best_key[k - 1]
+            if key > worst or (key == worst and row > best_row[k - 1]):
+                continue
+            slot = k - 1
+        while slot > 0 and best_key[slot - 1] > key:
+            best_key[slot] = best_key[slot - 1]
+            best_row[slot] = best_row[slot - 1]
+            slot -= 1
+        while slot > 0 and best_key[slot - 1] == key and best_row[slot - 1] > row:  # ties
+            best_key[slot] = best_key[slot - 1]
+            best_row[slot] = best_row[slot - 1]
+            slot -= 1
+        best_key[slot] = key
+        best_row[slot] = row
     return filled
 
 
@@ -190,12 +187,31 @@ def _collect(first, last, xs, ys, zs, rows, qx, qy, qz, threshold, cand_key, can
 @_compile(inline="always")
 def _select(cand_key, cand_row, count, best_key, best_row):
     """The (key, row) k-best lists [k] (sorted; inf / _NONE where fewer) of the ``count``
-    collected candidates; returns how many slots are taken."""
+    collected candidates; returns how many slots are taken. The insertion is ``_scan``'s,
+    written out on purpose: shared as one inlined helper, the 2 cm self-search of
+    ``benchmarks/knn.py`` took 187 ms of CPU instead of 119."""
+    k = best_key.shape[0]
     best_key[:] = np.inf
     best_row[:] = _NONE
     filled = 0
     for j in range(count):
-        filled = _insert(cand_key[j], cand_row[j], best_key, best_row, filled)
+        key = cand_key[j]
+        row = cand_row[j]
+        if filled < k:
+            slot = filled
+            filled += 1
+        else:
+            worst = best_key[k - 1]
+            if key > worst or (key == worst and row > best_row[k - 1]):
+                continue
+            slot = k - 1
+        while slot > 0 and (best_key[slot - 1] > key
+                            or (best_key[slot - 1] == key and best_row[slot - 1] > row)):
+            best_key[slot] = best_key[slot - 1]
+            best_row[slot] = best_row[slot - 1]
+            slot -= 1
+        best_key[slot] = key
+        best_row[slot] = row
     return filled
 
 
