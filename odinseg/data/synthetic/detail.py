@@ -14,7 +14,6 @@ hash of the cell index and the primitive's seed, so a surface looks the same fro
 
 from __future__ import annotations
 
-import colorsys
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -177,8 +176,8 @@ def _face_axes(half: np.ndarray) -> tuple[int, int]:
 
 
 def _display(h: float, s: float, v: float) -> np.ndarray:
-    """An HSV display colour as linear albedo."""
-    return np.array(colorsys.hsv_to_rgb(h % 1.0, s, v)) ** 2.2
+    """An HSV display colour as linear albedo [3]."""
+    return _hsv(np.array([h % 1.0]), np.array([float(s)]), np.array([float(v)]))[0] ** 2.2
 
 
 def add_surface_detail(layout, rng: np.random.Generator) -> None:

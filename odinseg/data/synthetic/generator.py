@@ -194,7 +194,7 @@ def generate(index: int, seed: int, config: SynthConfig | None = None, progress=
                                       float(sensor.saturation))
                 if sensor.jpeg_quality:
                     rgb[v] = jpeg_round_trip(rgb[v], int(sensor.jpeg_quality))
-                depth[v] = sensor_depth(view.depth, view.incidence, rng_depth, config.sensor, fx=float(K[0, 0]))
+                depth[v] = sensor_depth(view.depth, view.incidence, rng_depth, sensor, fx=float(K[0, 0]))
                 semantic[v], instance[v] = view.semantic, view.instance
                 if progress is not None:
                     progress(1)
