@@ -550,15 +550,20 @@ def _knn_cells(query: torch.Tensor, reference: torch.Tensor, k: int, q_offsets: 
     as every backend."""
     import numpy as np
 
-    if name == "numba":
-        from odinseg.geometry.knn_numba import numba_knn as cell_knn
-    else:
-        from odinseg.geometry.knn_grid import grid_knn as cell_knn
-
     q = query.detach().to("cpu", torch.float64).numpy()
     r = q if reference is query else reference.detach().to("cpu", torch.float64).numpy()
-    with np.errstate(over="ignore", invalid="ignore"):  # (the rows in ``left`` are unset)
-        keys, rows, left = cell_knn(q, r, k, q_offsets.tolist(), r_offsets.tolist())
+    bounds = q_offsets.tolist(), r_offsets.tolist()
+    if name == "numba":
+        from odinseg.geometry.knn_numba import numba_knn
+
+        # the kernel rounds the square roots once, to float32 or float64
+        rounded = np.float32 if dtype == torch.float32 else np.float64
+        roots, rows, left = numba_knn(q, r, k, *bounds, dtype=rounded)
+        distances = torch.from_numpy(roots).to(dtype)
+    else:
+        from odinseg.geometry.knn_grid import grid_knn
+
+        keys, rows, left = grid_knn(q, r, k, *bounds)
         distances = torch.from_numpy(np.sqrt(keys)).to(dtype)
     indices = torch.from_numpy(rows)
     if left.size:

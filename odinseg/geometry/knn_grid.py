@@ -44,7 +44,7 @@ _CELLS_PER_BLOCK = 2048
 _FAR = 1e150
 
 
-def _target_points_per_cell(k: int) -> float:
+def target_points_per_cell(k: int) -> float:
     """Mean references per occupied cell the cell side aims at (about 2.3 for k = 8: the
     3x3x3 block then proves nearly every query of a voxelised surface)."""
     return 0.22 * max(k, 3) + 0.55
@@ -61,7 +61,7 @@ def cell_size(reference: np.ndarray, scene: np.ndarray, low: np.ndarray, extent:
     """A cell side for the references [N,3] (scene [N], per-scene minimum corner low [B,3],
     largest scene extent ``extent``): the points-per-cell of a 32^3 and a 16^3 grid give the
     cloud's dimension d (2 for surfaces) and the side where a cell holds about
-    ``_target_points_per_cell(k)`` points."""
+    ``target_points_per_cell(k)`` points."""
     step = max(1, reference.shape[0] // 65536)
     reference, scene = reference[::step], scene[::step]
     n = reference.shape[0]
@@ -72,7 +72,7 @@ def cell_size(reference: np.ndarray, scene: np.ndarray, low: np.ndarray, extent:
     half = n / _occupied(cells // 2, scene, side // 2)
     dim = float(np.clip(np.log2(max(half / fine, 1.0)), 1.0, 3.0))
     fine *= step  # points per cell of the whole cloud
-    return coarse * (_target_points_per_cell(k) / fine) ** (1.0 / dim), dim
+    return coarse * (target_points_per_cell(k) / fine) ** (1.0 / dim), dim
 
 
 class _Grid:

@@ -36,7 +36,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from odinseg.geometry.knn_grid import cell_size
+from odinseg.geometry.knn_grid import target_points_per_cell
 
 __all__ = ["numba_knn"]
 
@@ -282,15 +282,61 @@ def _extend_box(points, low, high):
 
 
 @_compile
-def _search(query, reference, same, low, h, margin, max_table, row_offset, out_keys, out_rows,
-            proven):
+def _density_side(points, low, extent, points_per_cell):
+    """``knn_grid.cell_size`` for one scene in one compiled pass: the points [n,3] (at most
+    65536 of them, evenly strided) per occupied cell of a 32^3 and a 16^3 grid from ``low``
+    [3] over ``extent`` give the cloud's dimension d and the side where a cell holds about
+    ``points_per_cell`` points."""
+    n = points.shape[0]
+    step = max(1, n // 65536)
+    coarse = extent / 32 * (1 + 1e-9)
+    fine_seen = np.zeros(32 * 32 * 32, np.bool_)
+    half_seen = np.zeros(16 * 16 * 16, np.bool_)
+    sampled = fine_cells = half_cells = 0
+    for i in range(0, n, step):
+        c = np.empty(3, np.int64)
+        for a in range(3):
+            c[a] = min(max(np.int64(np.floor((points[i, a] - low[a]) / coarse)), 0), 31)
+        fine = (c[0] * 32 + c[1]) * 32 + c[2]
+        half = (c[0] // 2 * 16 + c[1] // 2) * 16 + c[2] // 2
+        fine_cells += not fine_seen[fine]
+        half_cells += not half_seen[half]
+        fine_seen[fine] = half_seen[half] = True
+        sampled += 1
+    fine = sampled / fine_cells
+    dim = min(max(np.log2(max(sampled / half_cells / fine, 1.0)), 1.0), 3.0)
+    return coarse * (points_per_cell / (fine * step)) ** (1.0 / dim)
+
+
+@_compile
+def _search(query, reference, same, points_per_cell, max_table, row_offset, out_dist,
+            out_rows, proven):
     """k nearest references [n,3] of the queries [m,3] (float64) in one scene.
 
-    ``same``: query is reference; ``max_table``: the most cells of a dense key table (else
-    hashed). Writes the keys and rows (+ row_offset; -1 / inf where the scene has fewer than
-    k) of the proven queries into out_keys / out_rows [m,k] and sets proven [m]."""
-    k = out_keys.shape[1]
+    ``same``: query is reference; ``points_per_cell``: ``knn_grid.target_points_per_cell``;
+    ``max_table``: the most cells of a dense key table (else hashed). Writes the distances
+    (the correctly rounded square root of the key, rounded to out_dist's dtype) and rows
+    (+ row_offset; inf / -1 where the scene has fewer than k) of the proven queries into
+    out_dist / out_rows [m,k] and sets proven [m]. Returns False, proving nothing, where the
+    cell keys of the scene would overflow int64."""
+    k = out_dist.shape[1]
     n, m = reference.shape[0], query.shape[0]
+    # The scene's box, cell side and rounding margin.
+    low, high = np.full(3, np.inf), np.full(3, -np.inf)
+    _extend_box(reference, low, high)
+    if not same:
+        _extend_box(query, low, high)
+    extent = max(high[0] - low[0], high[1] - low[1], high[2] - low[2])
+    if not extent > 0:  # every point identical: one cell
+        extent = 1.0
+    h = max(SIDE_FACTOR * _density_side(reference, low, extent, points_per_cell),
+            extent * 2.0**-19)
+    if (extent / h + 2) ** 3 >= 2.0**60:
+        return False
+    # rounding of (p - low) / h and of the bounds: a few ulps of the coordinates and of the
+    # cell coordinates (as knn_grid)
+    largest = max(np.abs(low).max(), np.abs(high).max())
+    margin = 16 * _EPS * (largest + extent + 2 * h)
     ref_cell = np.empty((n, 3), np.int64)
     top = np.zeros(3, np.int64)  # largest reference cell per axis
     for i in range(n):
@@ -460,46 +506,35 @@ def _search(query, reference, same, low, h, margin, max_table, row_offset, out_k
                 proven[q] = True
                 for j in range(k):
                     missing = best_row[j] == _NONE
-                    out_keys[q, j] = np.inf if missing else best_key[j]
+                    out_dist[q, j] = np.inf if missing else np.sqrt(best_key[j])
                     out_rows[q, j] = -1 if missing else best_row[j] + row_offset
+    return True
 
 
 def numba_knn(query: np.ndarray, reference: np.ndarray, k: int, q_bounds: list[int],
-              r_bounds: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+              r_bounds: list[int], dtype: type = np.float64
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact kNN of float64 query [M,3] among reference [N,3] (scenes by the bounds [B+1]).
 
-    Returns (keys [M,k] float64 exact keys, rows [M,k] int64 reference rows (-1 / inf where
-    the scene has fewer than k), left [L] query rows not proven here, whose keys and rows
-    the caller fills) - the contract of ``knn_grid.grid_knn``."""
+    Returns (distances [M,k] of ``dtype`` (np.float32 or np.float64): the correctly rounded
+    square roots of the exact keys, rounded once to ``dtype``; rows [M,k] int64 reference rows
+    (inf / -1 where the scene has fewer than k); left [L] query rows not proven here, whose
+    distances and rows the caller fills) - the contract of ``knn_grid.grid_knn``, with
+    distances where it returns keys."""
     num_query = query.shape[0]
-    keys = np.empty((num_query, k))
+    distances = np.empty((num_query, k), dtype=dtype)
     rows = np.empty((num_query, k), dtype=np.int64)
     proven = np.zeros(num_query, dtype=bool)
+    points_per_cell = target_points_per_cell(k)
     for b in range(len(q_bounds) - 1):
         q0, q1, r0, r1 = q_bounds[b], q_bounds[b + 1], r_bounds[b], r_bounds[b + 1]
         if q1 == q0:
             continue
         if r1 == r0:  # no reference in the scene: nothing to find
-            keys[q0:q1], rows[q0:q1], proven[q0:q1] = np.inf, -1, True
+            distances[q0:q1], rows[q0:q1], proven[q0:q1] = np.inf, -1, True
             continue
-        q_part, r_part = query[q0:q1], reference[r0:r1]
         same = query is reference and q0 == r0 and q1 == r1
-        low, high = np.full(3, np.inf), np.full(3, -np.inf)
-        _extend_box(r_part, low, high)
-        if not same:
-            _extend_box(q_part, low, high)
-        extent = float((high - low).max())
-        if not extent > 0:  # every point identical: one cell
-            extent = 1.0
-        side, _ = cell_size(r_part, np.zeros(r1 - r0, dtype=np.int64), low[None], extent, k)
-        side = max(SIDE_FACTOR * side, extent * 2.0**-19)
-        if (extent / side + 2) ** 3 >= 2.0**60:  # cell keys would overflow: the caller's path
-            continue
-        # rounding of (p - low) / side and of the bounds: a few ulps of the coordinates and
-        # of the cell coordinates (as knn_grid)
-        largest = float(np.maximum(np.abs(low), np.abs(high)).max())
-        margin = 16 * _EPS * (largest + extent + 2 * side)
         max_table = TABLE_CELLS_PER_POINT * (q1 - q0 + r1 - r0) + TABLE_CELLS
-        _search(r_part if same else q_part, r_part, same, low, side, margin, max_table, r0,
-                keys[q0:q1], rows[q0:q1], proven[q0:q1])
-    return keys, rows, np.flatnonzero(~proven)
+        _search(query[q0:q1], reference[r0:r1], same, points_per_cell, max_table, r0,
+                distances[q0:q1], rows[q0:q1], proven[q0:q1])
+    return distances, rows, np.flatnonzero(~proven)
