@@ -140,6 +140,21 @@ def test_auto_backend_and_errors():
         knn(points[:, :2], points, 1)
 
 
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
+def test_non_finite_coordinate_anywhere_is_an_input_error(dtype):
+    # the check reads the extremes (aminmax): one bad value in any row or column, of a size
+    # that fills vector lanes unevenly, is caught; huge finite values are not rejected
+    points = torch.rand(37, 3).to(dtype)
+    for value in (float("nan"), float("inf"), -float("inf")):
+        for position in range(points.numel()):
+            bad = points.clone()
+            bad.view(-1)[position] = value
+            with pytest.raises(InputError, match="query: contains NaN or inf"):
+                knn(bad, points, 2)
+    huge = points * torch.finfo(dtype).max
+    assert knn(huge, huge, 2, backend="brute")[1].shape == (37, 2)
+
+
 def test_many_copies_resolve_by_index():
     # 30 copies of 4 points: the 8 nearest of any copy are the 8 lowest-index copies
     base = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])

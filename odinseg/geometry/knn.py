@@ -176,8 +176,12 @@ def _check_points(name: str, points: torch.Tensor) -> None:
         raise InputError(f"{name}: expected shape [N,3], got {list(points.shape)}")
     if not points.is_floating_point():
         raise InputError(f"{name}: expected a floating-point tensor, got {points.dtype}")
-    if not bool(torch.isfinite(points).all()):
-        raise InputError(f"{name}: contains NaN or inf coordinates")
+    if points.numel():
+        # NaN propagates to both extremes and +-inf shows in one: a fifth of the time of
+        # isfinite().all() (which took 4 ms for 270k points)
+        extremes = torch.stack(torch.aminmax(points))
+        if not bool(torch.isfinite(extremes).all()):
+            raise InputError(f"{name}: contains NaN or inf coordinates")
 
 
 def _check_offsets(name: str, offsets: torch.Tensor | None, total: int,
