@@ -96,3 +96,22 @@ def test_numba_compiles_without_a_writable_cache(monkeypatch):
 
     compiled = numba_module._compile(add)
     assert compiled(2, 3) == 5 and not compiled._cache_hits and hasattr(compiled, "py_func")
+
+
+def test_select8_orders_like_a_sort_by_key_then_row():
+    # the k = 8 sorting network against Python's sort of (key, row) pairs: every candidate
+    # count from none to three times k, keys drawn from four values (ties everywhere, inf
+    # included) and rows in random order
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    best_key, best_row = np.empty(8), np.empty(8, dtype=np.int64)
+    for count in range(25):
+        for _ in range(40):
+            keys = rng.choice([0.0, 0.25, 1.0, np.inf], size=count + 3)  # +3: unread slots
+            rows = rng.permutation(100)[:count + 3].astype(np.int64)
+            filled = numba_module._select8(keys, rows, count, best_key, best_row)
+            expected = sorted(zip(keys[:count].tolist(), rows[:count].tolist()))[:8]
+            expected += [(np.inf, numba_module._NONE)] * (8 - len(expected))
+            assert filled == min(count, 8)
+            assert list(zip(best_key.tolist(), best_row.tolist())) == expected

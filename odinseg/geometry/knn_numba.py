@@ -7,8 +7,8 @@ ordered by ascending row.
 
 Layout (one scene at a time, own origin ``low`` = the minimum corner of its queries and
 references, own cell side h: SIDE_FACTOR x ``knn_grid.cell_size``). Point p lies in cell
-``floor((p - low) / h)`` per axis, linear key ``(x * Dy + y) * Dz + z``. The references are
-counting-sorted by key into a dense prefix-count table (cells of one z column are then one
+``floor((p - low) * (1 / h))`` per axis, linear key ``(x * Dy + y) * Dz + z``. The references
+are counting-sorted by key into a dense prefix-count table (cells of one z column are then one
 contiguous run), or, when the grid has more than TABLE_CELLS_PER_POINT cells a point (plus
 TABLE_CELLS), bucketed by an open-addressing hash table of the occupied cells (O(N) memory
 for any extent, slower lookups). Within a cell, rows ascend.
@@ -21,8 +21,9 @@ threshold, keeping those <= threshold in a candidate buffer without a branch per
 (each key is written, the count advances by the comparison); with fewer than k kept, the
 threshold doubles and the block is read again (at most until it is read whole). The kept
 candidates (about 10 a query on voxel centres) are then ordered into a (key, row) k-best
-list. Every reference not kept has a key above the threshold, hence above the k-th key:
-ties at the k-th key are always kept, so the lowest-row rule holds. A query is proven when
+list (for k = 8 by a sorting network in registers, else by sorted insertion). Every
+reference not kept has a key above the threshold, hence above the k-th key: ties at the k-th
+key are always kept, so the lowest-row rule holds. A query is proven when
 its k-th key is below the squared distance from the query to the outside of the block (a
 rounding margin and a 1e-12 relative slack included, as in ``knn_grid``; all bounds in
 squared metres), or when the block holds its whole scene; otherwise it reads the next ring
@@ -216,6 +217,77 @@ def _select(cand_key, cand_row, count, best_key, best_row):
 
 
 @_compile(inline="always")
+def _exchange(key_a, row_a, key_b, row_b):
+    """The (key, row) pairs a and b in (key, row) order, without a branch (min, max and
+    conditional moves)."""
+    swap = (key_b < key_a) | ((key_b == key_a) & (row_b < row_a))
+    return (min(key_a, key_b), row_b if swap else row_a,
+            max(key_a, key_b), row_a if swap else row_b)
+
+
+@_compile
+def _select8(cand_key, cand_row, count, best_key, best_row):
+    """``_select`` for k = 8, the model's k: the first eight candidates (empty slots inf /
+    _NONE) ordered by a sorting network of 19 exchanges held in registers, then each further
+    candidate that beats the eighth replaces it and moves down by exchanges. Same result as
+    ``_select``, 0.87x of the kernel's time at 8 cm. Compiled apart on purpose: inlined into
+    ``_search`` the kernel was 7 % slower, and loading the candidates through an inlined
+    helper that takes the arrays added two reference-count calls per load (2.4x slower)."""
+    k0 = cand_key[0] if 0 < count else np.inf
+    r0 = cand_row[0] if 0 < count else _NONE
+    k1 = cand_key[1] if 1 < count else np.inf
+    r1 = cand_row[1] if 1 < count else _NONE
+    k2 = cand_key[2] if 2 < count else np.inf
+    r2 = cand_row[2] if 2 < count else _NONE
+    k3 = cand_key[3] if 3 < count else np.inf
+    r3 = cand_row[3] if 3 < count else _NONE
+    k4 = cand_key[4] if 4 < count else np.inf
+    r4 = cand_row[4] if 4 < count else _NONE
+    k5 = cand_key[5] if 5 < count else np.inf
+    r5 = cand_row[5] if 5 < count else _NONE
+    k6 = cand_key[6] if 6 < count else np.inf
+    r6 = cand_row[6] if 6 < count else _NONE
+    k7 = cand_key[7] if 7 < count else np.inf
+    r7 = cand_row[7] if 7 < count else _NONE
+    k0, r0, k2, r2 = _exchange(k0, r0, k2, r2)
+    k1, r1, k3, r3 = _exchange(k1, r1, k3, r3)
+    k4, r4, k6, r6 = _exchange(k4, r4, k6, r6)
+    k5, r5, k7, r7 = _exchange(k5, r5, k7, r7)
+    k0, r0, k4, r4 = _exchange(k0, r0, k4, r4)
+    k1, r1, k5, r5 = _exchange(k1, r1, k5, r5)
+    k2, r2, k6, r6 = _exchange(k2, r2, k6, r6)
+    k3, r3, k7, r7 = _exchange(k3, r3, k7, r7)
+    k0, r0, k1, r1 = _exchange(k0, r0, k1, r1)
+    k2, r2, k3, r3 = _exchange(k2, r2, k3, r3)
+    k4, r4, k5, r5 = _exchange(k4, r4, k5, r5)
+    k6, r6, k7, r7 = _exchange(k6, r6, k7, r7)
+    k2, r2, k4, r4 = _exchange(k2, r2, k4, r4)
+    k3, r3, k5, r5 = _exchange(k3, r3, k5, r5)
+    k1, r1, k4, r4 = _exchange(k1, r1, k4, r4)
+    k3, r3, k6, r6 = _exchange(k3, r3, k6, r6)
+    k1, r1, k2, r2 = _exchange(k1, r1, k2, r2)
+    k3, r3, k4, r4 = _exchange(k3, r3, k4, r4)
+    k5, r5, k6, r6 = _exchange(k5, r5, k6, r6)
+    for j in range(8, count):
+        key, row = cand_key[j], cand_row[j]
+        if key > k7 or (key == k7 and row > r7):
+            continue
+        k7, r7 = key, row
+        k6, r6, k7, r7 = _exchange(k6, r6, k7, r7)
+        k5, r5, k6, r6 = _exchange(k5, r5, k6, r6)
+        k4, r4, k5, r5 = _exchange(k4, r4, k5, r5)
+        k3, r3, k4, r4 = _exchange(k3, r3, k4, r4)
+        k2, r2, k3, r3 = _exchange(k2, r2, k3, r3)
+        k1, r1, k2, r2 = _exchange(k1, r1, k2, r2)
+        k0, r0, k1, r1 = _exchange(k0, r0, k1, r1)
+    best_key[0], best_key[1], best_key[2], best_key[3] = k0, k1, k2, k3
+    best_key[4], best_key[5], best_key[6], best_key[7] = k4, k5, k6, k7
+    best_row[0], best_row[1], best_row[2], best_row[3] = r0, r1, r2, r3
+    best_row[4], best_row[5], best_row[6], best_row[7] = r4, r5, r6, r7
+    return min(count, 8)
+
+
+@_compile(inline="always")
 def _gap(offset, below, above):
     """Distance in cells along one axis from a query to the cell ``offset`` cells from its
     own; below / above: its distances to its own cell's lower / upper face."""
@@ -239,9 +311,11 @@ def _run(key, dense, table, hash_keys, hash_cells):
 
 
 @_compile(inline="always")
-def _cell_of(x, low, h):
-    """Float cell coordinate (x - low) / h and its floor; the one formula for both sides."""
-    u = (x - low) / h
+def _cell_of(x, low, inv_h):
+    """Float cell coordinate (x - low) * inv_h and its floor; the one formula for both sides
+    (a product: the rounding margin covers its one more rounding, and it is cheaper than a
+    division)."""
+    u = (x - low) * inv_h
     return u, np.int64(np.floor(u))
 
 
@@ -290,13 +364,14 @@ def _density_side(points, low, extent, points_per_cell):
     n = points.shape[0]
     step = max(1, n // 65536)
     coarse = extent / 32 * (1 + 1e-9)
+    inv_coarse = 1.0 / coarse
     fine_seen = np.zeros(32 * 32 * 32, np.bool_)
     half_seen = np.zeros(16 * 16 * 16, np.bool_)
     sampled = fine_cells = half_cells = 0
     for i in range(0, n, step):
         c = np.empty(3, np.int64)
         for a in range(3):
-            c[a] = min(max(np.int64(np.floor((points[i, a] - low[a]) / coarse)), 0), 31)
+            c[a] = min(max(np.int64(np.floor((points[i, a] - low[a]) * inv_coarse)), 0), 31)
         fine = (c[0] * 32 + c[1]) * 32 + c[2]
         half = (c[0] // 2 * 16 + c[1] // 2) * 16 + c[2] // 2
         fine_cells += not fine_seen[fine]
@@ -333,15 +408,16 @@ def _search(query, reference, same, points_per_cell, max_table, row_offset, out_
             extent * 2.0**-19)
     if (extent / h + 2) ** 3 >= 2.0**60:
         return False
-    # rounding of (p - low) / h and of the bounds: a few ulps of the coordinates and of the
+    # rounding of (p - low) * (1 / h) and of the bounds: a few ulps of the coordinates and of the
     # cell coordinates (as knn_grid)
     largest = max(np.abs(low).max(), np.abs(high).max())
     margin = 16 * _EPS * (largest + extent + 2 * h)
+    inv_h = 1.0 / h
     ref_cell = np.empty((n, 3), np.int64)
     top = np.zeros(3, np.int64)  # largest reference cell per axis
     for i in range(n):
         for a in range(3):
-            ref_cell[i, a] = _cell_of(reference[i, a], low[a], h)[1]
+            ref_cell[i, a] = _cell_of(reference[i, a], low[a], inv_h)[1]
             top[a] = max(top[a], ref_cell[i, a])
     dims_y, dims_z = top[1] + 1, top[2] + 1
     cells = (top[0] + 1) * dims_y * dims_z
@@ -378,7 +454,7 @@ def _search(query, reference, same, points_per_cell, max_table, row_offset, out_
         inside = np.empty(m, np.bool_)
         for i in range(m):
             for a in range(3):
-                q_cell_of[i, a] = _cell_of(query[i, a], low[a], h)[1]
+                q_cell_of[i, a] = _cell_of(query[i, a], low[a], inv_h)[1]
             inside[i] = (q_cell_of[i, 0] <= top[0]) and (q_cell_of[i, 1] <= top[1]) \
                 and (q_cell_of[i, 2] <= top[2])
         picked = np.flatnonzero(inside)
@@ -444,7 +520,7 @@ def _search(query, reference, same, points_per_cell, max_table, row_offset, out_
             qx, qy, qz = qxs[p], qys[p], qzs[p]
             near = 1.0  # cells to the nearest face of its own cell
             for a, coordinate in enumerate((qx, qy, qz)):
-                u, c = _cell_of(coordinate, low[a], h)
+                u, c = _cell_of(coordinate, low[a], inv_h)
                 below[a] = u - c
                 above[a] = 1.0 - below[a]
                 near = min(near, below[a], above[a])
@@ -465,7 +541,10 @@ def _search(query, reference, same, points_per_cell, max_table, row_offset, out_
                 if collected >= k or threshold == np.inf:
                     break
                 threshold = np.inf if threshold >= h * h else max(2.0 * threshold, h * h / 16)
-            filled = _select(cand_key, cand_row, collected, best_key, best_row)
+            if k == 8:
+                filled = _select8(cand_key, cand_row, collected, best_key, best_row)
+            else:
+                filled = _select(cand_key, cand_row, collected, best_key, best_row)
             guess = best_key[k - 1]
             accounted = block_count  # references scanned or proven farther than the k-th key
             radius = 1
