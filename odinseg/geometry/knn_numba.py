@@ -368,8 +368,8 @@ def _density_side(points, low, extent, points_per_cell):
     fine_seen = np.zeros(32 * 32 * 32, np.bool_)
     half_seen = np.zeros(16 * 16 * 16, np.bool_)
     sampled = fine_cells = half_cells = 0
+    c = np.empty(3, np.int64)
     for i in range(0, n, step):
-        c = np.empty(3, np.int64)
         for a in range(3):
             c[a] = min(max(np.int64(np.floor((points[i, a] - low[a]) * inv_coarse)), 0), 31)
         fine = (c[0] * 32 + c[1]) * 32 + c[2]
@@ -408,8 +408,8 @@ def _search(query, reference, same, points_per_cell, max_table, row_offset, out_
             extent * 2.0**-19)
     if (extent / h + 2) ** 3 >= 2.0**60:
         return False
-    # rounding of (p - low) * (1 / h) and of the bounds: a few ulps of the coordinates and of the
-    # cell coordinates (as knn_grid)
+    # rounding of (p - low) * (1 / h) and of the bounds: a few ulps of the coordinates and
+    # of the cell coordinates (as knn_grid)
     largest = max(np.abs(low).max(), np.abs(high).max())
     margin = 16 * _EPS * (largest + extent + 2 * h)
     inv_h = 1.0 / h
