@@ -79,12 +79,33 @@ def test_checkpoint_holds_the_average_and_resume_is_exact(data, tmp_path):
         assert torch.equal(value, again.model_state[name]), name
         assert torch.equal(raw[name], again.tensors["train_model"][name]), name
 
-    with pytest.raises(InputError, match="written without train.ema_decay"):
-        plain = [o for o in overrides if not o.startswith("train.ema_decay")]
-        train(load_experiment(None, [*plain, "train.max_steps=2"]), tmp_path / "c",
-              build_model=build_stand_in, show_progress=False)
-        train(load_experiment(None, [*overrides, "train.max_steps=3"]), tmp_path / "c", resume=True,
-              build_model=build_stand_in, show_progress=False)
+
+
+def test_a_run_resumed_without_an_average_gains_one_at_the_resumed_weights(data, tmp_path):
+    plain = [f"data.root={data}", "train.checkpoint_every=1", "train.keep_checkpoints=5",
+             "train.validate=false", *BASE]
+    twin = train(load_experiment(None, [*plain, "train.max_steps=4"]), tmp_path / "plain",
+                 build_model=build_stand_in, show_progress=False)
+    raw = {step: ckpt.load_checkpoint(twin.run_dir / "checkpoints" / f"step_{step}").model_state
+           for step in (2, 3, 4)}
+    train(load_experiment(None, [*plain, "train.max_steps=2"]), tmp_path / "gained",
+          build_model=build_stand_in, show_progress=False)
+    gained = train(load_experiment(None, [*plain, "train.ema_decay=0.8", "train.max_steps=4"]),
+                   tmp_path / "gained", resume=True, build_model=build_stand_in, show_progress=False)
+    loaded = ckpt.load_checkpoint(gained.last_checkpoint)
+    assert loaded.state["ema_updates"] == 2
+    assert any(not torch.equal(loaded.model_state[k], v) for k, v in raw[4].items() if v.is_floating_point())
+    for name, value in raw[4].items():
+        # the average leaves training alone: the raw weights are the plain run's
+        assert torch.equal(loaded.tensors["train_model"][name], value), name
+        if not value.is_floating_point():
+            continue
+        # from the step-2 weights, two updates with the warm-up's d_0 = 1/10 and d_1 = 2/11
+        expected = raw[2][name].double()
+        for t, step in enumerate((3, 4)):
+            d = min(0.8, (1 + t) / (10 + t))
+            expected = d * expected + (1 - d) * raw[step][name].double()
+        torch.testing.assert_close(loaded.model_state[name].double(), expected, rtol=1e-5, atol=1e-6)
 
 
 def test_repeat_factors_follow_the_lvis_formula():

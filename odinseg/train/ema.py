@@ -9,6 +9,7 @@ are copied. The average is kept in float32 whatever the model's dtype.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -16,6 +17,8 @@ import torch
 
 from odinseg.errors import InputError
 from odinseg.train.hooks import HookBase
+
+log = logging.getLogger("odinseg.train")
 
 
 def check_decay(decay: float) -> float:
@@ -76,7 +79,8 @@ class WeightAverageHook(HookBase):
     """The training loop's weight average (``train.ema_decay``): updated after every step, the
     checkpoint's model (the raw weights go in its ``train_model`` tensors, which resume loads
     back into the model), and the weights validation runs with. Placed before the checkpoint
-    and validation hooks."""
+    and validation hooks. A run resumed from a checkpoint without an average gains one,
+    started at the resumed weights."""
 
     def __init__(self, decay: float) -> None:
         self.decay = check_decay(decay)  # refused when the hooks are built, before any step
@@ -84,10 +88,13 @@ class WeightAverageHook(HookBase):
         self._resumed: tuple[dict[str, torch.Tensor], int] | None = None
 
     def on_resume(self, trainer, loaded) -> None:
-        if "train_model" not in loaded.tensors:
-            raise InputError(f"checkpoint {trainer.resumed_from}: written without train.ema_decay; resume it "
-                             "with train.ema_decay=0 or start a new run from it (train.init_weights)")
-        self._resumed = (loaded.model_state, int(loaded.state.get("ema_updates", 0)))
+        # a checkpoint written without an average (no "train_model"): the average starts at
+        # the resumed weights with its warm-up from the first update, as a fresh run's does
+        if "train_model" in loaded.tensors:
+            self._resumed = (loaded.model_state, int(loaded.state.get("ema_updates", 0)))
+        else:
+            log.info("checkpoint %s has no weight average: it starts at the resumed weights",
+                        trainer.resumed_from)
 
     def before_train(self, trainer) -> None:
         self.average = WeightAverage(trainer.model, self.decay)
