@@ -115,3 +115,19 @@ def test_select8_orders_like_a_sort_by_key_then_row():
             expected += [(np.inf, numba_module._NONE)] * (8 - len(expected))
             assert filled == min(count, 8)
             assert list(zip(best_key.tolist(), best_row.tolist())) == expected
+
+
+@pytest.mark.parametrize("name", [*clouds(), "room_1cm"])
+def test_compiled_cell_side_is_knn_grid_rule(name):
+    """``_density_side`` (one compiled pass) against ``knn_grid.cell_size``, the numpy rule it
+    restates; the room at 1 cm (150k points, more than 65536) exercises the strided sample."""
+    import numpy as np
+
+    from odinseg.geometry.knn_grid import cell_size, target_points_per_cell
+
+    points = (room_surface(0.01) if name == "room_1cm" else clouds()[name]).double().numpy()
+    low = points.min(0)
+    extent = float((points.max(0) - low).max())
+    expected, _ = cell_size(points, np.zeros(len(points), np.int64), low[None], extent, 8)
+    got = numba_module._density_side(points, low, extent, target_points_per_cell(8))
+    assert got == pytest.approx(expected, rel=1e-12)

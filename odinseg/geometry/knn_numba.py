@@ -392,8 +392,8 @@ def _search(query, reference, same, points_per_cell, max_table, row_offset, out_
     ``max_table``: the most cells of a dense key table (else hashed). Writes the distances
     (the correctly rounded square root of the key, rounded to out_dist's dtype) and rows
     (+ row_offset; inf / -1 where the scene has fewer than k) of the proven queries into
-    out_dist / out_rows [m,k] and sets proven [m]. Returns False, proving nothing, where the
-    cell keys of the scene would overflow int64."""
+    out_dist / out_rows [m,k] and sets proven [m]; proves nothing where the cell keys of the
+    scene would overflow int64 (its queries go to the caller's path)."""
     k = out_dist.shape[1]
     n, m = reference.shape[0], query.shape[0]
     # The scene's box, cell side and rounding margin.
@@ -407,7 +407,7 @@ def _search(query, reference, same, points_per_cell, max_table, row_offset, out_
     h = max(SIDE_FACTOR * _density_side(reference, low, extent, points_per_cell),
             extent * 2.0**-19)
     if (extent / h + 2) ** 3 >= 2.0**60:
-        return False
+        return
     # rounding of (p - low) * (1 / h) and of the bounds: a few ulps of the coordinates and
     # of the cell coordinates (as knn_grid)
     largest = max(np.abs(low).max(), np.abs(high).max())
@@ -587,7 +587,6 @@ def _search(query, reference, same, points_per_cell, max_table, row_offset, out_
                     missing = best_row[j] == _NONE
                     out_dist[q, j] = np.inf if missing else np.sqrt(best_key[j])
                     out_rows[q, j] = -1 if missing else best_row[j] + row_offset
-    return True
 
 
 def numba_knn(query: np.ndarray, reference: np.ndarray, k: int, q_bounds: list[int],
