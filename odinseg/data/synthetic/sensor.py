@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from odinseg.data.synthetic.appearance import tone_map
+from odinseg.geometry.cameras import axis_angle_to_matrix
 
 
 @dataclass
@@ -133,7 +134,7 @@ def motion_blur(radiance: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray,
     rotvec = cv2.Rodrigues(np.ascontiguousarray(step[:3, :3], dtype=np.float64))[0][:, 0]
 
     def positions(fraction: float) -> tuple[np.ndarray, np.ndarray]:
-        rotation = _rotation(fraction * rotvec)
+        rotation = axis_angle_to_matrix(fraction * rotvec)
         moved = (point - fraction * step[:3, 3]) @ rotation  # camera-at-fraction frame: R^T (X - t)
         depth_f = np.maximum(moved[..., 2], 1e-6)
         return (intrinsics[0, 0] * moved[..., 0] / depth_f + intrinsics[0, 2],
@@ -248,16 +249,6 @@ def sensor_depth(depth: np.ndarray, incidence: np.ndarray, rng: np.random.Genera
     return out.astype(np.float32)
 
 
-def _rotation(axis_angle: np.ndarray) -> np.ndarray:
-    """Rodrigues: axis-angle [3] (radians) -> rotation [3,3]."""
-    angle = float(np.linalg.norm(axis_angle))
-    if angle < 1e-15:
-        return np.eye(3)
-    k = axis_angle / angle
-    skew = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(angle) * skew + (1 - math.cos(angle)) * skew @ skew
-
-
 def perturb_poses(poses: np.ndarray, rng: np.random.Generator, config: SensorConfig) -> np.ndarray:
     """Written poses [N,4,4]: drift (random walk along the sequence) + per-frame error, both
     applied about the camera centre."""
@@ -267,8 +258,6 @@ def perturb_poses(poses: np.ndarray, rng: np.random.Generator, config: SensorCon
     noise_t = rng.normal(0.0, config.pose_noise_m, (num, 3))
     noise_r = rng.normal(0.0, math.radians(config.pose_noise_deg), (num, 3))
     out = poses.copy()
-    for i in range(num):
-        rotation = _rotation(drift_r[i] + noise_r[i])
-        out[i, :3, :3] = rotation @ poses[i, :3, :3]
-        out[i, :3, 3] = poses[i, :3, 3] + drift_t[i] + noise_t[i]
+    out[:, :3, :3] = axis_angle_to_matrix(drift_r + noise_r) @ poses[:, :3, :3]
+    out[:, :3, 3] = poses[:, :3, 3] + drift_t + noise_t
     return out
