@@ -80,7 +80,6 @@ def test_checkpoint_holds_the_average_and_resume_is_exact(data, tmp_path):
         assert torch.equal(raw[name], again.tensors["train_model"][name]), name
 
 
-
 def test_a_run_resumed_without_an_average_gains_one_at_the_resumed_weights(data, tmp_path):
     plain = [f"data.root={data}", "train.checkpoint_every=1", "train.keep_checkpoints=5",
              "train.validate=false", *BASE]

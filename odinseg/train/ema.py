@@ -94,7 +94,7 @@ class WeightAverageHook(HookBase):
             self._resumed = (loaded.model_state, int(loaded.state.get("ema_updates", 0)))
         else:
             log.info("checkpoint %s has no weight average: it starts at the resumed weights",
-                        trainer.resumed_from)
+                     trainer.resumed_from)
 
     def before_train(self, trainer) -> None:
         self.average = WeightAverage(trainer.model, self.decay)
