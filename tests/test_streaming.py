@@ -246,13 +246,13 @@ def test_merge_iou_on_co_observed_points_equals_sets():
                                        votes=torch.from_numpy(votes).to(torch.uint8),
                                        seen=torch.from_numpy(seen).to(torch.uint8), low=torch.zeros(3),
                                        high=torch.ones(3), score_sum=0.5, observations=1))
-    got = streaming._co_observed_iou(tracks)
-    for i, a in enumerate(tracks):
-        for j, b in enumerate(tracks):
+    for a in tracks:
+        for b in tracks:
+            got = streaming._co_observed_iou(a, b, a.mask_points(), b.mask_points())
             mask_a, mask_b = set(a.mask_points().tolist()), set(b.mask_points().tolist())
             inter = len(mask_a & mask_b)
             union = len(mask_a & set(b.points.tolist())) + len(mask_b & set(a.points.tolist())) - inter
-            assert float(got[i, j]) == pytest.approx(inter / union if union else 0.0, abs=1e-12)
+            assert got == (inter / union if union else 0.0)
 
 
 class DuplicatingOracle(room.OracleSegmenter):

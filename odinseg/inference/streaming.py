@@ -55,6 +55,7 @@ one-line :class:`odinseg.errors.InputError` (a programming error, not a sensor g
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import warnings
 from collections import Counter, deque
 from collections.abc import Iterable
@@ -70,6 +71,7 @@ from odinseg.geometry.depth_edges import depth_edge_pixels
 from odinseg.geometry.normals import nonzero_normals
 from odinseg.geometry.sensor_cloud import view_voxel_sums
 from odinseg.inference.api import Segmenter
+from odinseg.inference.counters import add_counters, counters_at, merge_sorted
 from odinseg.inference.keyframes import KeyframeConfig, KeyframeSelector, pack_keys, pose_distance
 from odinseg.inference.results import SceneInstances
 
@@ -116,24 +118,6 @@ class _Keyframe:
     view: Scene  # one validated view
     points: torch.Tensor  # [N] int64 map points this keyframe sees
     frame_id: int
-
-
-def _merge_sorted(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Union of two ascending int64 sets a [n], b [l] without sorting them again: (union [u]
-    ascending, the position [n] of each a in it, the position [l] of each b in it). O(n + l log n)."""
-    if a.numel():
-        hit = a[torch.searchsorted(a, b).clamp_max(a.shape[0] - 1)] == b
-        extra = b[~hit]
-    else:
-        extra = b
-    slots = torch.searchsorted(a, extra) + torch.arange(extra.shape[0])
-    is_extra = torch.zeros(a.shape[0] + extra.shape[0], dtype=torch.bool)
-    is_extra[slots] = True
-    union = torch.empty(is_extra.shape[0], dtype=torch.int64)
-    union[slots] = extra
-    position_a = torch.nonzero(~is_extra).flatten()
-    union[position_a] = a
-    return union, position_a, torch.searchsorted(union, b)
 
 
 class _Rows:
@@ -195,7 +179,7 @@ class _PointMap:
         self._sums.extend(new_keys.shape[0])
         self._sums.data.index_add_(0, index, rows)
         # merge the new keys into the sorted ones: O(map) copying, no sort of the whole map
-        merged, old_slots, new_slots = _merge_sorted(self._sorted, new_keys)
+        merged, old_slots, new_slots = merge_sorted(self._sorted, new_keys)
         order = torch.empty(len(self), dtype=torch.int64)
         order[old_slots], order[new_slots] = self._order, torch.arange(start, len(self))
         self._sorted, self._order = merged, order
@@ -246,24 +230,13 @@ class _Track:
     def on(self, local: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(votes, seen) [L] uint8 at the map points ``local`` [L] (ascending), 0 where not
         observed."""
-        position = torch.searchsorted(self.points, local).clamp_max(self.points.shape[0] - 1)
-        hit = self.points[position] == local
-        zero = torch.zeros((), dtype=torch.uint8)
-        return torch.where(hit, self.votes[position], zero), torch.where(hit, self.seen[position], zero)
+        return counters_at(self.points, self.votes, self.seen, local)
 
     def add(self, local: torch.Tensor, votes: torch.Tensor, seen: torch.Tensor) -> None:
-        """Add counters votes, seen [L] (int) at the map points ``local`` [L] (ascending), then
+        """Add counters votes, seen [L] uint8 at the map points ``local`` [L] (ascending), then
         halve the counters if some point's observations reached the limit."""
-        points, mine, theirs = _merge_sorted(self.points, local)
-        total_votes = torch.zeros(points.shape[0], dtype=torch.int16)
-        total_seen = torch.zeros(points.shape[0], dtype=torch.int16)
-        total_votes[mine] = self.votes.to(torch.int16)
-        total_seen[mine] = self.seen.to(torch.int16)
-        total_votes[theirs] += votes.to(torch.int16)
-        total_seen[theirs] += seen.to(torch.int16)
-        if points.numel() and int(total_seen.max()) >= _VOTE_LIMIT:
-            total_votes, total_seen = (total_votes + 1) // 2, (total_seen + 1) // 2
-        self.points, self.votes, self.seen = points, total_votes.to(torch.uint8), total_seen.to(torch.uint8)
+        self.points, self.votes, self.seen = add_counters(self.points, self.votes, self.seen, local, votes, seen,
+                                                          _VOTE_LIMIT)
 
     def grow_box(self, low: torch.Tensor, high: torch.Tensor) -> None:
         self.low, self.high = torch.minimum(self.low, low), torch.maximum(self.high, high)
@@ -300,25 +273,14 @@ def match_instances(window_masks: torch.Tensor, window_classes: torch.Tensor,
     return [(int(r), int(c)) for r, c in zip(rows, cols) if iou[r, c] > min_iou]
 
 
-def _co_observed_iou(tracks: list[_Track]) -> torch.Tensor:
-    """[T,T] float64 mask IoU of every pair of tracks on the points both have observed:
-    inter / (|mask_i & observed_j| + |mask_j & observed_i| - inter) (0 where that is 0)."""
-    low = min(int(t.points[0]) for t in tracks if t.points.numel())
-    high = max(int(t.points[-1]) for t in tracks if t.points.numel())
-    present = torch.zeros(high - low + 1, dtype=torch.bool)  # occupancy: no sort of the union
-    for track in tracks:
-        present[track.points - low] = True
-    rank = torch.cumsum(present, 0) - 1
-    observed = torch.zeros(len(tracks), int(present.sum()))
-    masks = torch.zeros_like(observed)
-    for k, track in enumerate(tracks):
-        position = rank[track.points - low]
-        observed[k, position] = 1.0
-        masks[k, position[track.mask()]] = 1.0
-    inter = (masks @ masks.T).to(torch.float64)  # exact: counts below 2**24
-    in_other = (masks @ observed.T).to(torch.float64)  # [i, j] = |mask_i & observed_j|
-    union = in_other + in_other.T - inter
-    return torch.where(union > 0, inter / union.clamp_min(1), torch.zeros_like(inter))
+def _co_observed_iou(a: _Track, b: _Track, mask_a: torch.Tensor, mask_b: torch.Tensor) -> float:
+    """Mask IoU of two tracks on the points both have observed, from their mask points
+    ``mask_a``, ``mask_b`` (ascending): inter / (|mask_a & observed_b| + |mask_b & observed_a| -
+    inter), 0 where that is 0. O(|mask| log n): no dense rows over the union."""
+    votes, seen = b.on(mask_a)
+    inter = int((votes.to(torch.int16) * 2 > seen.to(torch.int16)).sum())
+    union = int((seen > 0).sum()) + int((a.on(mask_b)[1] > 0).sum()) - inter
+    return inter / union if union > 0 else 0.0
 
 
 class StreamingSegmenter:
@@ -552,11 +514,12 @@ class StreamingSegmenter:
         gone: set[int] = set()
         if config.merge_iou is not None and len(touched) > 1:
             pairs = []
-            iou = _co_observed_iou(touched)
-            labels = torch.tensor([t.label for t in touched])
-            iou[labels[:, None] != labels[None, :]] = 0.0
-            for i, j in torch.nonzero(torch.triu(iou, diagonal=1) > config.merge_iou).tolist():
-                pairs.append((float(iou[i, j]), touched[i], touched[j]))
+            masks = [t.mask_points() for t in touched]
+            for i, j in itertools.combinations(range(len(touched)), 2):  # one class only can merge
+                if touched[i].label == touched[j].label:
+                    iou = _co_observed_iou(touched[i], touched[j], masks[i], masks[j])
+                    if iou > config.merge_iou:
+                        pairs.append((iou, touched[i], touched[j]))
             for _, older, younger in sorted(pairs, key=lambda p: (-p[0], p[1].id, p[2].id)):
                 if older.id in gone or younger.id in gone:
                     continue
