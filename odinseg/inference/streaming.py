@@ -29,13 +29,16 @@ instances whose mask fell below ``prune_points`` points or whose score fell belo
 
 Cost and memory. Each map instance keeps sparse counters: the sorted map points it was
 observed on, with a vote and an observation count (uint8) per point; a pass reads and writes
-only the instances whose observed points meet the window's points, so its cost follows the
-window, not the map. The counters equal dense [instances x points] ones exactly (a row that
-reaches 254 observations is halved, rounding up, as before). The map holds 184 bytes per 2 cm
-voxel (key, sorted key and order, xyz/rgb/normal/count sums in float64, 20 semantic sums in
-float32; 192 with its superpoint id), up to twice that while the buffers grow, plus 10 bytes
-per (instance, observed point): bounded by the mapped area, not the
-frame count; once an area is covered no frame there becomes a keyframe and nothing grows.
+only the instances whose observed points meet the window's points (lookups and sums by one
+linear merge of sorted lists, :mod:`odinseg.inference.counters`; merge IoUs per same-class
+pair from the counters), so its cost follows the window, not the map. The counters equal
+dense [instances x points] ones exactly (a row that reaches 254 observations is halved,
+rounding up, as before). The map holds 184 bytes per 2 cm voxel (key, sorted key and order,
+xyz/rgb/normal/count sums in float64, 20 semantic sums in float32; 192 with its superpoint
+id), its buffers up to 1.5x that (they grow by half), plus 10 bytes per (instance, observed
+point): bounded by the mapped area, not the frame count; once an area is covered no frame
+there becomes a keyframe and nothing grows. After each pass the freed heap goes back to the
+system (``release_memory``).
 
 Bad input, per frame (the returned status names it and ``skipped`` counts it):
 
@@ -54,7 +57,9 @@ one-line :class:`odinseg.errors.InputError` (a programming error, not a sensor g
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
+import functools
 import itertools
 import warnings
 from collections import Counter, deque
@@ -96,7 +101,10 @@ class StreamingConfig:
     depth-edge pixels (steeper than this incidence, see depth_edge_pixels) stay out of the
     map (None = keep every pixel); keyframe_segments: superpoints are computed once per
     keyframe on the map points it adds and kept (False: on all of a window's points at every
-    pass, as segment_scene does); max_jump / jump_patience: pose-jump handling."""
+    pass, as segment_scene does); max_jump / jump_patience: pose-jump handling;
+    release_memory: after each pass the heap's free pages go back to the system (glibc's
+    ``malloc_trim``; nothing on other C libraries), so a pass's freed working memory does not
+    stay in the process as fragments while the stream runs for hours."""
 
     window: int = 8
     update_every: int = 2
@@ -110,6 +118,7 @@ class StreamingConfig:
     keyframe_segments: bool = True
     max_jump: float = 1.0
     jump_patience: int = 3
+    release_memory: bool = True
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
 
 
@@ -121,8 +130,8 @@ class _Keyframe:
 
 
 class _Rows:
-    """A [n, width] tensor that grows by appending zero rows (capacity doubles, so appending
-    costs amortised O(new rows))."""
+    """A [n, width] tensor that grows by appending zero rows (capacity grows 1.5x, so appending
+    costs amortised O(new rows) and at most a third of the buffer is headroom)."""
 
     def __init__(self, width: int, dtype: torch.dtype) -> None:
         self._buffer = torch.zeros(0, width, dtype=dtype)
@@ -135,7 +144,7 @@ class _Rows:
     def extend(self, count: int) -> None:
         needed = self.length + count
         if needed > self._buffer.shape[0]:
-            grown = torch.zeros(max(needed, 2 * self._buffer.shape[0], 1024), self._buffer.shape[1],
+            grown = torch.zeros(max(needed, 3 * self._buffer.shape[0] // 2, 1024), self._buffer.shape[1],
                                 dtype=self._buffer.dtype)
             grown[: self.length] = self.data
             self._buffer = grown
@@ -243,6 +252,26 @@ class _Track:
 
     def nbytes(self) -> int:
         return sum(t.numel() * t.element_size() for t in (self.points, self.votes, self.seen, self.low, self.high))
+
+
+@functools.cache
+def _malloc_trim():
+    """glibc's ``malloc_trim`` of this process, or None (another C library)."""
+    try:
+        return ctypes.CDLL(None).malloc_trim
+    except (AttributeError, OSError):
+        return None
+
+
+def release_free_heap() -> bool:
+    """Return the C heap's free pages to the system (``malloc_trim(0)``: torch tensors freed
+    after a pass otherwise stay in the process as heap fragments); False where the C library
+    has no malloc_trim."""
+    trim = _malloc_trim()
+    if trim is None:
+        return False
+    trim(0)
+    return True
 
 
 def match_instances(window_masks: torch.Tensor, window_classes: torch.Tensor,
@@ -506,6 +535,8 @@ class StreamingSegmenter:
             touched.add(self._next_instance)
             self._next_instance += 1
         self._merge_and_prune([t for t in self._tracks if t.id in touched])
+        if self.config.release_memory:
+            release_free_heap()
 
     def _merge_and_prune(self, touched: list[_Track]) -> None:
         """Merge touched map instances of one class overlapping above ``merge_iou`` into the
