@@ -265,3 +265,44 @@ def test_shipped_model_sees_160x120_for_640x480():
     root = Path(__file__).resolve().parents[1]
     assert "160x120" in (root / "README.md").read_text() and "short_edge: 120" in (root / "README.md").read_text()
     assert "160x120" in (root / "MODEL_CARD.md").read_text()
+
+
+def test_training_checkpoint_runs_at_its_trained_size(tmp_path, checkpoint, caplog):
+    """A training checkpoint (RUN/checkpoints/step_<N>, no inference.yaml) sees views at the
+    short edge of the frames it was trained on (data.image_size in its state.json), not 240;
+    inference.yaml and explicit options still win; frames at their own size or an unreadable
+    state.json leave the default."""
+    import dataclasses
+
+    import yaml
+
+    from odinseg.config import config_to_dict
+    from odinseg.train.checkpoint import save_checkpoint
+    from odinseg.train.experiment import ExperimentConfig
+
+    model = load_model(checkpoint).model
+
+    def training_checkpoint(run: str, image_size) -> Path:
+        config = ExperimentConfig()
+        config = dataclasses.replace(config, data=dataclasses.replace(config.data, image_size=image_size))
+        return save_checkpoint(tmp_path / run, 7, model_state=model.state_dict(),
+                               model_config=yaml.safe_load((checkpoint / "config.yaml").read_text()),
+                               classes=scannet20().to_json(), tensors={},
+                               state={"step": 7, "config": config_to_dict(config)})
+
+    trained = training_checkpoint("run120", (120, 160))
+    loaded = load_model(trained)
+    assert loaded.config.short_edge == 120 and loaded.model_size(480, 640) == (120, 160)
+    assert loaded.describe_model_size(480, 640) == (
+        "model input: views at 160x120 (from 640x480), short_edge 120 from the training checkpoint's "
+        f"data.image_size 120x160 ({trained / 'state.json'})")
+    assert load_model(trained, short_edge=240).config.short_edge == 240  # the options win
+    assert load_model(training_checkpoint("run_portrait", (320, 200))).config.short_edge == 200
+    assert load_model(training_checkpoint("run_native", None)).describe_model_size(480, 640).endswith(
+        "short_edge 240 from the default")
+    exported = export_checkpoint(trained, tmp_path / "shipped", short_edge=180)
+    assert load_model(exported).config.short_edge == 180  # an inference.yaml wins
+    (trained / "state.json").write_text("{not json")
+    with caplog.at_level("WARNING"):
+        assert load_model(trained).config.short_edge == 240
+    assert "no training image size readable" in caplog.text

@@ -32,7 +32,8 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--short-edge", type=int, default=None, metavar="PX",
                         help="downscale views so the shorter edge has PX pixels before the model "
                              "(0 = native size; default: the checkpoint's inference.yaml, 120 for the "
-                             "shipped model, else 240); the run prints the size the model sees")
+                             "shipped model; a training checkpoint's data.image_size; else 240); the run "
+                             "prints the size the model sees")
     parser.add_argument("--views-per-pass", type=int, default=None, metavar="N",
                         help="most views the model sees at once; longer scenes run in interleaved "
                              "passes that are merged (default 30; 0 = all views in one pass, the "

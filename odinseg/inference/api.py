@@ -19,6 +19,7 @@ trajectory), merged on the shared target points: memory stays flat as views grow
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -476,13 +477,33 @@ class PreparedScene:
 # ---------------------------------------------------------------------- checkpoints
 
 
+def _trained_short_edge(folder: Path) -> tuple[int, str] | None:
+    """(short edge, where it came from) of a training checkpoint's frames (``data.image_size``
+    in its state.json), or None: no state.json, frames at their own size, or unreadable (a
+    warning; the default then applies)."""
+    path = folder / "state.json"
+    if not path.is_file():
+        return None
+    try:
+        size = json.loads(path.read_text(encoding="utf-8"))["config"]["data"]["image_size"]
+        if size is None:
+            return None
+        height, width = (int(v) for v in size)
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        log.warning("%s: no training image size readable (%s); short_edge keeps its default", path, error)
+        return None
+    return min(height, width), f"the training checkpoint's data.image_size {height}x{width} ({path})"
+
+
 def load_model(folder_or_preset: str | Path | None = None, *, device: str | torch.device = "cpu",
                class_names: Sequence[str] | None = None, **options) -> Segmenter:
     """A :class:`Segmenter` for a checkpoint folder (docs/design.md#checkpoints: model.safetensors,
     config.yaml, classes.json), a preset name (``"odin_tiny"``..., random weights) or, with
     None, the shipped model. ``class_names``: the label set of an open-vocabulary model (see
     :class:`Segmenter`). ``options`` are :class:`SegmenterConfig` fields; they override
-    the folder's optional ``inference.yaml`` (the settings that suit that model).
+    the folder's optional ``inference.yaml`` (the settings that suit that model); a training
+    checkpoint without one (``RUN/checkpoints/step_<N>``) runs its views at the short edge
+    it was trained at (``data.image_size`` in its state.json), not the default 240.
     ``Segmenter.config_sources`` records where each setting came from (``"the options"`` for
     ``options``; :meth:`Segmenter.describe_model_size` prints it)."""
     import yaml
@@ -496,6 +517,10 @@ def load_model(folder_or_preset: str | Path | None = None, *, device: str | torc
         with open(folder / checkpoint.INFERENCE_FILE, encoding="utf-8") as f:
             written = yaml.safe_load(f) or {}
         sources = {name: f"the checkpoint's {folder / checkpoint.INFERENCE_FILE}" for name in written}
+    elif folder is not None and (trained := _trained_short_edge(folder)) is not None:
+        # a training checkpoint: its weights learned the scale of the frames it was trained on
+        config = dataclasses.replace(config, short_edge=trained[0])
+        sources = {"short_edge": trained[1]}
     unknown = sorted(set(options) - set(config_to_dict(config)))
     if unknown:
         raise InputError(f"{unknown[0]}: not a Segmenter option (expected one of "
