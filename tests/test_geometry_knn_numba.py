@@ -94,7 +94,7 @@ def test_numba_compiles_without_a_writable_cache(monkeypatch):
     def add(a, b):
         return a + b
 
-    compiled = numba_module._compile(add)
+    compiled = numba_module.compile_kernel(add)
     assert compiled(2, 3) == 5 and not compiled._cache_hits and hasattr(compiled, "py_func")
 
 

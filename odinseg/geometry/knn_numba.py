@@ -39,7 +39,7 @@ import numpy as np
 
 from odinseg.geometry.knn_grid import target_points_per_cell
 
-__all__ = ["numba_knn"]
+__all__ = ["numba_knn", "compile_kernel"]
 
 _EPS = float(np.finfo(np.float64).eps)
 _SLACK = 1e-12
@@ -59,18 +59,18 @@ _NONE = np.iinfo(np.int64).max  # row of an empty k-best slot (after every real 
 GUESS_FACTOR = 1.4
 
 
-def _compile(function=None, **options):
+def compile_kernel(function=None, **options):
     """njit with an on-disk cache; without a writable cache location (a read-only install,
     no home folder) numba refuses ``cache=True``, and the kernel is compiled each process."""
     if function is None:
-        return lambda f: _compile(f, **options)
+        return lambda f: compile_kernel(f, **options)
     try:
         return numba.njit(cache=True, nogil=True, **options)(function)
     except RuntimeError:
         return numba.njit(nogil=True, **options)(function)
 
 
-@_compile(inline="always")
+@compile_kernel(inline="always")
 def _hash_slot(key, mask):
     """Slot of an int64 cell key in a table of mask + 1 (a power of two) slots."""
     mixed = key * -7046029254386353131  # multiply-xorshift mixing (int64 products wrap)
@@ -80,7 +80,7 @@ def _hash_slot(key, mask):
     return mixed & mask
 
 
-@_compile
+@compile_kernel
 def _bucket(cx, cy, cz, dims_y, dims_z):
     """Number the cells [n] of integer coordinates cx/cy/cz by first appearance.
 
@@ -119,7 +119,7 @@ def _bucket(cx, cy, cz, dims_y, dims_z):
     return table_keys, table_cells, starts, order
 
 
-@_compile(inline="always")
+@compile_kernel(inline="always")
 def _find(table_keys, table_cells, key):
     """The cell number of a key, -1 when no reference lies in it."""
     mask = table_keys.shape[0] - 1
@@ -133,7 +133,7 @@ def _find(table_keys, table_cells, key):
         slot = (slot + 1) & mask
 
 
-@_compile(inline="always")
+@compile_kernel(inline="always")
 def _scan(first, last, xs, ys, zs, rows, qx, qy, qz, best_key, best_row, filled, buffer):
     """Insert the sorted references first..last-1 into the (key, row) k-best lists, of
     which ``filled`` slots are taken; returns the new count."""
@@ -168,7 +168,7 @@ def _scan(first, last, xs, ys, zs, rows, qx, qy, qz, best_key, best_row, filled,
     return filled
 
 
-@_compile(inline="always")
+@compile_kernel(inline="always")
 def _collect(first, last, xs, ys, zs, rows, qx, qy, qz, threshold, cand_key, cand_row,
              collected):
     """Append the references first..last-1 whose key is <= threshold to cand_key / cand_row
@@ -185,7 +185,7 @@ def _collect(first, last, xs, ys, zs, rows, qx, qy, qz, threshold, cand_key, can
     return collected
 
 
-@_compile(inline="always")
+@compile_kernel(inline="always")
 def _select(cand_key, cand_row, count, best_key, best_row):
     """The (key, row) k-best lists [k] (sorted; inf / _NONE where fewer) of the ``count``
     collected candidates; returns how many slots are taken. The insertion is ``_scan``'s,
@@ -216,7 +216,7 @@ def _select(cand_key, cand_row, count, best_key, best_row):
     return filled
 
 
-@_compile(inline="always")
+@compile_kernel(inline="always")
 def _exchange(key_a, row_a, key_b, row_b):
     """The (key, row) pairs a and b in (key, row) order, without a branch (min, max and
     conditional moves)."""
@@ -225,7 +225,7 @@ def _exchange(key_a, row_a, key_b, row_b):
             max(key_a, key_b), row_a if swap else row_b)
 
 
-@_compile
+@compile_kernel
 def _select8(cand_key, cand_row, count, best_key, best_row):
     """``_select`` for k = 8, the model's k: the first eight candidates (empty slots inf /
     _NONE) ordered by a sorting network of 19 exchanges held in registers, then each further
@@ -287,7 +287,7 @@ def _select8(cand_key, cand_row, count, best_key, best_row):
     return min(count, 8)
 
 
-@_compile(inline="always")
+@compile_kernel(inline="always")
 def _gap(offset, below, above):
     """Distance in cells along one axis from a query to the cell ``offset`` cells from its
     own; below / above: its distances to its own cell's lower / upper face."""
@@ -298,7 +298,7 @@ def _gap(offset, below, above):
     return 0.0
 
 
-@_compile(inline="always")
+@compile_kernel(inline="always")
 def _run(key, dense, table, hash_keys, hash_cells):
     """(first, last) positions in the sorted references of the cell with linear ``key``:
     table = prefix counts by key (dense) or run starts by cell number (hashed)."""
@@ -310,7 +310,7 @@ def _run(key, dense, table, hash_keys, hash_cells):
     return table[cell], table[cell + 1]
 
 
-@_compile(inline="always")
+@compile_kernel(inline="always")
 def _cell_of(x, low, inv_h):
     """Float cell coordinate (x - low) * inv_h and its floor; the one formula for both sides
     (a product: the rounding margin covers its one more rounding, and it is cheaper than a
@@ -319,7 +319,7 @@ def _cell_of(x, low, inv_h):
     return u, np.int64(np.floor(u))
 
 
-@_compile
+@compile_kernel
 def _counting_sort(keys, size):
     """Rows [n] ordered by keys [n] in 0..size-1, ascending rows within a key; and the
     prefix counts [size + 1] (row positions of key c: table[c]..table[c + 1])."""
@@ -337,7 +337,7 @@ def _counting_sort(keys, size):
     return order, table
 
 
-@_compile(inline="always")
+@compile_kernel(inline="always")
 def _lower_sq(gap, h, margin):
     """Lower bound in metres, squared, of a gap of ``gap`` cells along one axis: the cell
     coordinates are within ``margin`` / h of the exact ones."""
@@ -345,7 +345,7 @@ def _lower_sq(gap, h, margin):
     return metres * metres
 
 
-@_compile
+@compile_kernel
 def _extend_box(points, low, high):
     """low / high [3] lowered / raised to the per-axis minimum / maximum of points [n,3]
     (one pass: numpy's axis-0 reductions of an [n,3] array are strided)."""
@@ -355,7 +355,7 @@ def _extend_box(points, low, high):
             high[a] = max(high[a], points[i, a])
 
 
-@_compile
+@compile_kernel
 def _density_side(points, low, extent, points_per_cell):
     """``knn_grid.cell_size`` for one scene in one compiled pass: the points [n,3] (at most
     65536 of them, evenly strided) per occupied cell of a 32^3 and a 16^3 grid from ``low``
@@ -383,7 +383,7 @@ def _density_side(points, low, extent, points_per_cell):
     return coarse * (points_per_cell / (fine * step)) ** (1.0 / dim)
 
 
-@_compile
+@compile_kernel
 def _search(query, reference, same, points_per_cell, max_table, row_offset, out_dist,
             out_rows, proven):
     """k nearest references [n,3] of the queries [m,3] (float64) in one scene.

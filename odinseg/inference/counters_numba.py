@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from odinseg.geometry.knn_numba import _compile
+from odinseg.geometry.knn_numba import compile_kernel
 
 __all__ = ["counters_at_sorted", "add_counters_sorted"]
 
 
-@_compile
+@compile_kernel
 def counters_at_sorted(points, votes, seen, local):
     """(votes [L], seen [L]) uint8 at ``local`` [L]: a walk over ``local`` that gallops through
     ``points`` [n] (doubling steps, then bisection), O(L log(n / L + 1))."""
@@ -41,7 +41,7 @@ def counters_at_sorted(points, votes, seen, local):
     return out_votes, out_seen
 
 
-@_compile
+@compile_kernel
 def add_counters_sorted(points, votes, seen, local, add_votes, add_seen, limit):
     """(union [u] int64, votes [u], seen [u] uint8): the two counter sets summed on the union of
     their ascending point lists, every count halved (rounding up) when some summed seen >= limit.
