@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import platform
 import sys
 import warnings
 from pathlib import Path
@@ -471,3 +472,24 @@ def test_superpoints_are_computed_once_per_keyframe():
     for i, frame in enumerate(room.frames(2, (36, 48), frames_per_loop=12)):
         plain.add_frame(*frame, frame_id=i)
     assert plain.window_scene().segments is None
+
+
+def test_release_memory_after_each_pass(monkeypatch):
+    """release_memory hands the freed heap back once per model pass (glibc's malloc_trim where
+    the C library has it) and changes nothing in the map."""
+    if platform.libc_ver()[0] == "glibc":
+        assert streaming.release_free_heap() is True
+    calls = []
+    monkeypatch.setattr(streaming, "release_free_heap", lambda: calls.append(1) or True)
+    results = {}
+    for release in (True, False):
+        calls.clear()
+        stream = StreamingSegmenter(room.OracleSegmenter(), StreamingConfig(window=4, update_every=2,
+                                                                            release_memory=release))
+        for i, frame in enumerate(room.frames(30, HW)):
+            stream.add_frame(*frame, frame_id=i)
+        assert stream.num_updates >= 3
+        assert len(calls) == (stream.num_updates if release else 0)
+        results[release] = stream.instances()
+    for name in ("masks", "scores", "instance_ids", "label_ids", "semantic"):
+        assert torch.equal(getattr(results[True], name), getattr(results[False], name)), name
