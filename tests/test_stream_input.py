@@ -101,6 +101,8 @@ def test_segment_stream_never_stacks_the_capture(tmp_path, monkeypatch, capsys):
         assert main(["segment", str(capture), "--stream", "--checkpoint", str(shipped), "--out", str(out)]) == 0
         printed = capsys.readouterr().out
         assert "from 640x480" in printed and "5 frames accepted" in printed
+        times = next(line for line in printed.splitlines() if line.startswith("time per frame: median "))
+        assert "(all 5 frames)" in times and times.endswith("keyframes per second of frame time")
         predictions = json.loads((out / "predictions.json").read_text())
         assert predictions["num_instances"] > 0
         assert main(["segment", str(capture), "--stream", "--align-up", "--checkpoint", str(shipped),

@@ -24,7 +24,12 @@ from odinseg.geometry.depth_edges import depth_edge_pixels
 from odinseg.geometry.sensor_cloud import sensor_cloud_reference
 from odinseg.inference import streaming
 from odinseg.inference.keyframes import KeyframeConfig, KeyframeSelector, pose_distance
-from odinseg.inference.streaming import StreamingConfig, StreamingSegmenter, match_instances
+from odinseg.inference.streaming import (
+    StreamingConfig,
+    StreamingSegmenter,
+    match_instances,
+    summarize_stream,
+)
 
 sys.path.insert(0, str(Path(__file__).parent))
 import _stream_fixtures as room  # noqa: E402
@@ -493,3 +498,36 @@ def test_release_memory_after_each_pass(monkeypatch):
         results[release] = stream.instances()
     for name in ("masks", "scores", "instance_ids", "label_ids", "semantic"):
         assert torch.equal(getattr(results[True], name), getattr(results[False], name)), name
+
+
+def test_frame_times_are_bounded_and_exact():
+    """FrameTimes: count, total and longest over every frame; percentiles over the last
+    RECENT frames only (numpy's percentile of those), so a stream of hours keeps 1000 floats."""
+    from odinseg.inference.streaming import FrameTimes
+
+    times = FrameTimes()
+    assert times.percentile(50) == 0.0
+    values = np.random.default_rng(0).exponential(0.01, 2500)
+    values[7] = 3.0  # the longest, long gone from the recent frames
+    for v in values:
+        times.add(float(v))
+    assert times.count == 2500 and len(times.recent) == FrameTimes.RECENT
+    assert times.total == pytest.approx(values.sum(), rel=1e-12) and times.longest == 3.0
+    for q in (50, 95):
+        assert times.percentile(q) == pytest.approx(np.percentile(values[-FrameTimes.RECENT:], q), rel=1e-12)
+
+
+def test_every_add_frame_call_is_timed():
+    """Skipped frames count too; the summary's second line reports the times and the rate."""
+    stream = StreamingSegmenter(room.OracleSegmenter(), StreamingConfig(window=4, update_every=2))
+    frames = list(room.frames(12, HW))
+    for i, frame in enumerate(frames):
+        stream.add_frame(*frame, frame_id=i)
+    stream.add_frame(*frames[-1], frame_id=11)  # repeated: skipped, still timed
+    assert stream.frame_times.count == 13 and stream.skipped["repeated"] == 1
+    assert 0 < stream.frame_times.percentile(50) <= stream.frame_times.longest <= stream.frame_times.total
+    first, second = summarize_stream(stream).split("\n")
+    assert first.startswith("12 frames accepted")
+    rate = stream.num_keyframes / stream.frame_times.total
+    assert second.startswith("time per frame: median ") and "(all 13 frames)" in second
+    assert second.endswith(f"{rate:.2f} keyframes per second of frame time")

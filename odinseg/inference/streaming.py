@@ -61,6 +61,7 @@ import ctypes
 import dataclasses
 import functools
 import itertools
+import time
 import warnings
 from collections import Counter, deque
 from collections.abc import Iterable
@@ -120,6 +121,28 @@ class StreamingConfig:
     jump_patience: int = 3
     release_memory: bool = True
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+
+
+@dataclass
+class FrameTimes:
+    """Wall seconds of each ``add_frame`` call: count, total and longest over the whole stream,
+    percentiles over the last ``RECENT`` frames (memory stays bounded on a stream of hours)."""
+
+    RECENT = 1000
+    count: int = 0
+    total: float = 0.0
+    longest: float = 0.0
+    recent: deque = field(default_factory=lambda: deque(maxlen=FrameTimes.RECENT))
+
+    def add(self, seconds: float) -> None:
+        self.count += 1
+        self.total += seconds
+        self.longest = max(self.longest, seconds)
+        self.recent.append(seconds)
+
+    def percentile(self, q: float) -> float:
+        """The q-th percentile (0-100) of the recent frames' seconds (0 before any frame)."""
+        return float(np.percentile(np.fromiter(self.recent, float), q)) if self.recent else 0.0
 
 
 @dataclass
@@ -357,6 +380,7 @@ class StreamingSegmenter:
         self._next_segment = 0
         self._next_instance = 1
         self._cached: SceneInstances | None = None
+        self.frame_times = FrameTimes()
 
     # ------------------------------------------------------------------ frames
 
@@ -374,7 +398,15 @@ class StreamingSegmenter:
         """Add one frame: rgb [3,H,W] uint8, depth [H,W] metres (0 = no reading; None = none),
         intrinsics [3,3], cam_to_world [4,4] (torch or numpy); frame_id: its number in the
         stream (default: one more than the last). Returns ``"keyframe"``, ``"frame"`` (accepted,
-        not kept) or the skip reason (module docstring)."""
+        not kept) or the skip reason (module docstring). Its wall time goes into
+        ``frame_times``."""
+        start = time.perf_counter()
+        try:
+            return self._add_frame(rgb, depth, intrinsics, cam_to_world, frame_id)
+        finally:
+            self.frame_times.add(time.perf_counter() - start)
+
+    def _add_frame(self, rgb, depth, intrinsics, cam_to_world, frame_id: int | None) -> str:
         if frame_id is not None and self._last_id is not None:
             if int(frame_id) == self._last_id:
                 return self._skip("repeated")
@@ -642,13 +674,21 @@ def stream_scene(scene: Scene, segmenter: Segmenter | None = None, config: Strea
 
 
 def summarize_stream(stream: StreamingSegmenter) -> str:
-    """One line: frames, keyframes, passes, map size, instances and the skip counts."""
+    """Two lines: frames, keyframes, passes, map size, instances and the skip counts; the time
+    per frame (``add_frame``'s wall time: median and 95th percentile of the last frames,
+    longest) and keyframes per second of that time."""
     skipped = ", ".join(f"{n} {reason}" for reason, n in sorted(stream.skipped.items())) or "none"
+    times = stream.frame_times
+    rate = stream.num_keyframes / times.total if times.total > 0 else 0.0
+    recent = f"the last {len(times.recent)}" if times.count > len(times.recent) else f"all {times.count}"
     return (f"{stream.num_frames} frames accepted, {stream.num_keyframes} keyframes, "
             f"{stream.num_updates} model passes, {len(stream.map)} map points, "
             f"{stream.num_instances} map instances ({stream.num_merged} merged, {stream.num_pruned} pruned); "
-            f"skipped: {skipped}")
+            f"skipped: {skipped}\n"
+            f"time per frame: median {1000 * times.percentile(50):.0f} ms, 95th percentile "
+            f"{1000 * times.percentile(95):.0f} ms ({recent} frames), longest {1000 * times.longest:.0f} ms "
+            f"(a frame that runs a model pass); {rate:.2f} keyframes per second of frame time")
 
 
-__all__ = ["StreamingSegmenter", "StreamingConfig", "KeyframeConfig", "match_instances", "stream_frames",
+__all__ = ["StreamingSegmenter", "StreamingConfig", "KeyframeConfig", "FrameTimes", "match_instances", "stream_frames",
            "stream_scene", "summarize_stream", "SKIP_REASONS"]
