@@ -686,8 +686,8 @@ def summarize_stream(stream: StreamingSegmenter) -> str:
             f"{stream.num_instances} map instances ({stream.num_merged} merged, {stream.num_pruned} pruned); "
             f"skipped: {skipped}\n"
             f"time per frame: median {1000 * times.percentile(50):.0f} ms, 95th percentile "
-            f"{1000 * times.percentile(95):.0f} ms ({recent} frames), longest {1000 * times.longest:.0f} ms "
-            f"(a frame that runs a model pass); {rate:.2f} keyframes per second of frame time")
+            f"{1000 * times.percentile(95):.0f} ms ({recent} frames), longest {1000 * times.longest:.0f} ms; "
+            f"{rate:.2f} keyframes per second of frame time")
 
 
 __all__ = ["StreamingSegmenter", "StreamingConfig", "KeyframeConfig", "FrameTimes", "match_instances", "stream_frames",
